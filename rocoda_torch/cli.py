@@ -1,0 +1,121 @@
+"""The `rocoda` command: `rocoda inspect FILE [--json]`, `rocoda demo [...]`, `rocoda --version`.
+
+User errors (a malformed dataset) print one line, `rocoda: error: <message>`, and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from . import __version__
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # the shell's convention for SIGINT
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rocoda", description="RoCoDA robot-demonstration augmentation.")
+    parser.add_argument("--version", action="version", version=f"rocoda {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    inspect = commands.add_parser("inspect", help="validate a robomimic/MimicGen HDF5 file and summarise it")
+    inspect.add_argument("file", metavar="FILE")
+    inspect.add_argument("--json", action="store_true", help="print the summary as JSON")
+    inspect.set_defaults(handler=_inspect)
+
+    demo = commands.add_parser("demo", help="generate source demos in simulation and augment them")
+    demo.add_argument("--task", default="stack_three")
+    demo.add_argument("--out", default="./rocoda_demo_out", metavar="DIR")
+    demo.add_argument("--num-demos", type=_positive_int, default=10, metavar="N")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--quiet", action="store_true")
+    demo.set_defaults(handler=_demo)
+    return parser
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version and usage errors: return their status instead of exiting
+        return int(exc.code or 0) if not isinstance(exc.code, str) else EXIT_USAGE
+    from .io import DatasetError
+
+    try:
+        return args.handler(args)
+    except DatasetError as exc:
+        print(f"rocoda: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("rocoda: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from .io import summarize
+
+    summary = summarize(args.file)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo  # imported here so `inspect` works without the simulator stack
+
+    run_demo(task=args.task, out=args.out, num_demos=args.num_demos, seed=args.seed, quiet=args.quiet)
+    return 0
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The summary as aligned text: a header of facts, then a table of keys."""
+    lengths = summary["lengths"]
+    space = summary["action_space"]
+    filters = ", ".join(f"{k} ({n})" for k, n in summary["filter_keys"].items()) or "none"
+    datagen = summary["datagen_info"]
+    facts = [
+        ("file", summary["file"]),
+        ("env", summary["env_name"] or "unknown"),
+        ("task", summary["task"] or "-"),
+        ("demos", f"{summary['n_demos']} ({summary['total_samples']} samples)"),
+        ("length", f"min {lengths['min']}  mean {lengths['mean']:.1f}  max {lengths['max']}"),
+        ("arms", ", ".join(summary["arms"])),
+        ("action space", f"{space['kind']}, {space['dims_per_arm']} per arm, {space['dim']} total"),
+        ("cameras", ", ".join(summary["cameras"]) or "none"),
+        ("entities", ", ".join(e["name"] for e in summary["entities"]) or "none"),
+        ("metadata", summary["meta_source"]),
+        ("filter keys", filters),
+        (
+            "datagen_info",
+            f"{'yes' if datagen['present'] else 'no'} ({datagen['demos']}/{summary['n_demos']} demos)",
+        ),
+    ]
+    width = max(len(name) for name, _ in facts)
+    lines = [f"{name:<{width}}  {value}" for name, value in facts]
+    lines += ["", *_key_lines(summary["keys"])]
+    differences = summary["key_differences"]
+    if differences["count"]:
+        lines.append(f"\nnote: {differences['count']} demo(s) have different keys from the first, e.g.:")
+        for note in differences["demos"]:
+            lines.append(f"  {note['demo']}: missing {note['missing'] or '-'}, extra {note['extra'] or '-'}")
+    return "\n".join(lines)
+
+
+def _key_lines(keys: dict[str, dict[str, Any]]) -> list[str]:
+    rows = [
+        (rel, "(" + ", ".join(map(str, k["shape"])) + ("," if len(k["shape"]) == 1 else "") + ")", k["dtype"])
+        for rel, k in keys.items()
+    ]
+    header = ("key (first demo)", "per-step shape", "dtype")
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(2)]
+    return [f"{a:<{widths[0]}}  {b:<{widths[1]}}  {c}" for a, b, c in [header, *rows]]

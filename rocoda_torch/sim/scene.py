@@ -1,0 +1,303 @@
+"""`Scene`: one MuJoCo model and its data, seen as named entities (arms, objects, fixtures).
+
+The flat state is robosuite's `[time, qpos, qvel]`. Poses are position (3,) + quaternion wxyz, or 4x4
+matrices. Rendering is offscreen (set MUJOCO_GL=egl or osmesa on a machine without a display).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ..episodes import Entity
+from .panda import ArmNames
+
+@dataclass(frozen=True)
+class Contact:
+    """One contact between two entities; `depth` > 0 is penetration in metres."""
+
+    entity1: str
+    entity2: str
+    geom1: str
+    geom2: str
+    depth: float
+    pos: np.ndarray
+
+
+class Scene:
+    """Named access to a MuJoCo model: state, entity poses, contacts and cameras.
+
+    `arms` maps an arm's entity name to its MJCF name prefix; `objects` names bodies with a free joint;
+    `fixtures` names static bodies. Every geom belongs to the entity whose body tree holds it, or to
+    '' (the world) if none does.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        *,
+        arms: dict[str, str],
+        objects: tuple[str, ...] = (),
+        fixtures: tuple[str, ...] = (),
+    ) -> None:
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.arm_names = {name: ArmNames(prefix) for name, prefix in arms.items()}
+        self.entities = (
+            tuple(Entity(n, "arm", self.arm_names[n].hand) for n in arms)
+            + tuple(Entity(n, "object", n) for n in objects)
+            + tuple(Entity(n, "fixture", n) for n in fixtures)
+        )
+        self._entity_index = {e.name: i for i, e in enumerate(self.entities)}
+        self._object_qpos = {}
+        self._object_qvel = {}
+        for name in objects:
+            body = self._id(mujoco.mjtObj.mjOBJ_BODY, name)
+            jnt = model.body_jntadr[body]
+            if jnt < 0 or model.jnt_type[jnt] != mujoco.mjtJoint.mjJNT_FREE:
+                raise ValueError(f"object {name!r} must be a body with a free joint")
+            self._object_qpos[name] = int(model.jnt_qposadr[jnt])
+            self._object_qvel[name] = int(model.jnt_dofadr[jnt])
+        for name in fixtures:
+            self._id(mujoco.mjtObj.mjOBJ_BODY, name)
+        self.geom_entity = self._geom_entities(arms)
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.shadows = False
+        mujoco.mj_forward(model, self.data)
+
+    # ---- names and ids -------------------------------------------------------------------------------
+    def _id(self, kind: mujoco.mjtObj, name: str) -> int:
+        i = mujoco.mj_name2id(self.model, kind, name)
+        if i < 0:
+            raise KeyError(f"model has no {kind.name[6:].lower()} named {name!r}")
+        return i
+
+    def body_id(self, name: str) -> int:
+        return self._id(mujoco.mjtObj.mjOBJ_BODY, name)
+
+    def _geom_entities(self, arms: dict[str, str]) -> np.ndarray:
+        """Entity index per geom (-1 for the world), found by walking each geom's body up to its root."""
+        m = self.model
+        root_entity = {}
+        for e in self.entities:
+            if e.kind == "arm":
+                root_entity[self.body_id(self.arm_names[e.name].base)] = self._entity_index[e.name]
+            else:
+                root_entity[self.body_id(e.name)] = self._entity_index[e.name]
+        out = np.full(m.ngeom, -1, dtype=np.int64)
+        for g in range(m.ngeom):
+            b = int(m.geom_bodyid[g])
+            while b != 0 and b not in root_entity:
+                b = int(m.body_parentid[b])
+            out[g] = root_entity.get(b, -1)
+        return out
+
+    @property
+    def entity_names(self) -> tuple[str, ...]:
+        return tuple(e.name for e in self.entities)
+
+    @property
+    def object_names(self) -> tuple[str, ...]:
+        return tuple(self._object_qpos)
+
+    # ---- flat state ----------------------------------------------------------------------------------
+    @property
+    def state_size(self) -> int:
+        return 1 + self.model.nq + self.model.nv
+
+    def get_state(self) -> np.ndarray:
+        d = self.data
+        return np.concatenate(([d.time], d.qpos, d.qvel))
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Set `[time, qpos, qvel]` and recompute positions; the solver warm start is cleared so that the
+        next step depends on the state alone (replays from a recorded state are bit-exact)."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (self.state_size,):
+            raise ValueError(f"state must have shape ({self.state_size},), got {state.shape}")
+        m, d = self.model, self.data
+        d.time = state[0]
+        d.qpos[:] = state[1 : 1 + m.nq]
+        d.qvel[:] = state[1 + m.nq :]
+        d.qacc_warmstart[:] = 0.0
+        mujoco.mj_forward(m, d)
+
+    def forward(self) -> None:
+        mujoco.mj_forward(self.model, self.data)
+
+    # ---- poses ---------------------------------------------------------------------------------------
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(position, quaternion wxyz) of an object, read from its free joint."""
+        a = self._object_qpos[self._check_object(name)]
+        q = self.data.qpos
+        return q[a : a + 3].copy(), q[a + 3 : a + 7].copy()
+
+    def set_object_pose(self, name: str, pos, quat, *, zero_velocity: bool = True) -> None:
+        """Place an object; call `forward()` (or `set_state`) before reading derived quantities."""
+        a = self._object_qpos[self._check_object(name)]
+        quat = np.asarray(quat, dtype=np.float64)
+        norm = np.linalg.norm(quat)
+        if not np.isfinite(norm) or abs(norm - 1.0) > 1e-6:
+            raise ValueError(f"quaternion for {name!r} must be unit (wxyz), got norm {norm}")
+        self.data.qpos[a : a + 3] = pos
+        self.data.qpos[a + 3 : a + 7] = quat
+        if zero_velocity:
+            v = self._object_qvel[name]
+            self.data.qvel[v : v + 6] = 0.0
+
+    def object_qpos_slice(self, name: str) -> slice:
+        a = self._object_qpos[self._check_object(name)]
+        return slice(a, a + 7)
+
+    def object_qvel_slice(self, name: str) -> slice:
+        v = self._object_qvel[self._check_object(name)]
+        return slice(v, v + 6)
+
+    def body_pose_matrix(self, body: str) -> np.ndarray:
+        """4x4 world pose of a body (from the last forward pass)."""
+        b = self.body_id(body)
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[b].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[b]
+        return T
+
+    def object_pose_matrix(self, name: str) -> np.ndarray:
+        return self.body_pose_matrix(self._check_object(name))
+
+    def site_pose_matrix(self, site: str) -> np.ndarray:
+        s = self._id(mujoco.mjtObj.mjOBJ_SITE, site)
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[s].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[s]
+        return T
+
+    def eef_pose_matrix(self, arm: str) -> np.ndarray:
+        return self.site_pose_matrix(self.arm_names[self._check_arm(arm)].tcp_site)
+
+    def _check_object(self, name: str) -> str:
+        if name not in self._object_qpos:
+            raise KeyError(f"unknown object {name!r}; objects are {list(self._object_qpos)}")
+        return name
+
+    def _check_arm(self, name: str) -> str:
+        if name not in self.arm_names:
+            raise KeyError(f"unknown arm {name!r}; arms are {list(self.arm_names)}")
+        return name
+
+    # ---- contacts ------------------------------------------------------------------------------------
+    def contacts(self) -> list[Contact]:
+        """Contacts of the last forward pass between different entities (the world counts as '')."""
+        d, m = self.data, self.model
+        out = []
+        for i in range(d.ncon):
+            c = d.contact[i]
+            e1, e2 = self.geom_entity[c.geom1], self.geom_entity[c.geom2]
+            if e1 == e2:
+                continue
+            out.append(
+                Contact(
+                    entity1=self.entities[e1].name if e1 >= 0 else "",
+                    entity2=self.entities[e2].name if e2 >= 0 else "",
+                    geom1=mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, c.geom1) or str(c.geom1),
+                    geom2=mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, c.geom2) or str(c.geom2),
+                    depth=float(-c.dist),
+                    pos=np.array(c.pos),
+                )
+            )
+        return out
+
+    def contact_pairs(self) -> np.ndarray:
+        """(ncon, 3) array of [entity1, entity2, depth] for fast scans (entity -1 is the world)."""
+        d = self.data
+        n = d.ncon
+        if n == 0:
+            return np.zeros((0, 3))
+        geoms = d.contact.geom[:n]
+        ent = self.geom_entity[geoms]
+        return np.column_stack((ent, -d.contact.dist[:n]))
+
+    def in_contact(self, a: str, b: str) -> bool:
+        ia, ib = self._entity_index[a], self._entity_index[b]
+        pairs = self.contact_pairs()
+        if len(pairs) == 0:
+            return False
+        e1, e2 = pairs[:, 0], pairs[:, 1]
+        return bool(np.any(((e1 == ia) & (e2 == ib)) | ((e1 == ib) & (e2 == ia))))
+
+    def geoms_in_contact(self, geom_a: set[int], geom_b: set[int]) -> bool:
+        d = self.data
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom[i]
+            if (g1 in geom_a and g2 in geom_b) or (g1 in geom_b and g2 in geom_a):
+                return True
+        return False
+
+    def entity_geoms(self, name: str) -> set[int]:
+        return set(np.flatnonzero(self.geom_entity == self._entity_index[name]).tolist())
+
+    def body_geoms(self, body: str) -> set[int]:
+        return set(np.flatnonzero(self.model.geom_bodyid == self.body_id(body)).tolist())
+
+    # ---- rendering -----------------------------------------------------------------------------------
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        m = self.model
+        return tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam))
+
+    def renderer(self, height: int, width: int) -> mujoco.Renderer:
+        key = (height, width)
+        r = self._renderers.get(key)
+        if r is None:
+            r = mujoco.Renderer(self.model, height, width)
+            self._renderers[key] = r
+        return r
+
+    def render(
+        self, camera: str, height: int = 84, width: int = 84, *, depth: bool = False, segmentation: bool = False
+    ) -> np.ndarray:
+        """RGB uint8 (H, W, 3) from a named camera; depth float32 (H, W) metres, or segmentation
+        int32 (H, W, 2) [object id, object type], when asked."""
+        if camera not in self.cameras:
+            raise KeyError(f"unknown camera {camera!r}; cameras are {list(self.cameras)}")
+        r = self.renderer(height, width)
+        if depth:
+            r.enable_depth_rendering()
+        elif segmentation:
+            r.enable_segmentation_rendering()
+        try:
+            r.update_scene(self.data, camera=camera)
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
+            return r.render()
+        finally:
+            r.disable_depth_rendering()
+            r.disable_segmentation_rendering()
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    # ---- appearance ----------------------------------------------------------------------------------
+    def set_entity_rgba(self, name: str, rgba) -> None:
+        """Recolour every geom of an entity (materials removed so the colour shows)."""
+        for g in self.entity_geoms(name):
+            self.model.geom_rgba[g] = rgba
+            self.model.geom_matid[g] = -1
+
+    def set_entity_material(self, name: str, material: str) -> None:
+        mat = self._id(mujoco.mjtObj.mjOBJ_MATERIAL, material)
+        for g in self.entity_geoms(name):
+            self.model.geom_matid[g] = mat
+            self.model.geom_rgba[g] = (1, 1, 1, 1)
+
+    def set_lighting(self, diffuse=None, ambient=None, direction_jitter=None) -> None:
+        m = self.model
+        if diffuse is not None:
+            m.light_diffuse[:] = diffuse
+        if ambient is not None:
+            m.light_ambient[:] = ambient
+        if direction_jitter is not None:
+            d = m.light_dir + np.asarray(direction_jitter)
+            m.light_dir[:] = d / np.linalg.norm(d, axis=-1, keepdims=True)

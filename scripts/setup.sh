@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Installs everything rocoda-torch needs on a fresh machine: the system GL libraries for offscreen MuJoCo
+# rendering, a virtual environment in .venv, PyTorch and the package with its dev extras.
+# Safe to run again: each part is skipped when it is already in place.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3}
+VENV=${VENV:-.venv}
+
+gl_libs_present() {
+  ldconfig -p 2>/dev/null | grep -q 'libOSMesa.so' && ldconfig -p 2>/dev/null | grep -q 'libEGL.so'
+}
+
+if ! gl_libs_present; then
+  echo "setup: installing the system GL libraries for offscreen rendering (osmesa, egl)"
+  if [ "$(id -u)" -eq 0 ]; then SUDO=""; elif command -v sudo >/dev/null; then SUDO="sudo"; else
+    echo "setup: need root (or sudo) to install libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri" >&2; exit 1
+  fi
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "setup: creating $VENV"
+  "$PYTHON" -m venv "$VENV"
+fi
+PIP="$VENV/bin/python -m pip"
+
+# The torch/torchvision pair known to work together on this kind of machine (see docs/install.md).
+case "$(uname -m)" in
+  x86_64) TORCH_PINS="torch==2.14.1 torchvision==0.29.1" ;;
+  aarch64|arm64) TORCH_PINS="torch==2.9.1 torchvision==0.24.1" ;;
+  *) TORCH_PINS="torch torchvision" ;;
+esac
+
+stamp="$VENV/.rocoda-setup-$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)"
+if [ ! -f "$stamp" ]; then
+  echo "setup: installing Python packages into $VENV (the first time takes a few minutes)"
+  $PIP install -q --upgrade pip
+  $PIP install -q $TORCH_PINS
+  $PIP install -q -e ".[dev]"
+  "$VENV/bin/python" -c "import torch, torchvision, kornia, mujoco, pytorch_kinematics, h5py; print('setup: ok, torch', torch.__version__, 'mujoco', mujoco.__version__)"
+  rm -f "$VENV"/.rocoda-setup-*
+  touch "$stamp"
+fi
