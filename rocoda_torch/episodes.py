@@ -283,7 +283,16 @@ class EpisodeSet(Sequence[Episode]):
         if filter_key not in self.filter_keys:
             raise KeyError(f"no filter key {filter_key!r}; have {sorted(self.filter_keys)}")
         keep = set(self.filter_keys[filter_key])
-        return EpisodeSet([e for e in self if e.name in keep], self.meta, attrs=self.attrs, path=self.path)
+        # Other filter keys survive, restricted to the demos kept, so writing a subset keeps its masks.
+        masks = {k: [n for n in v if n in keep] for k, v in self.filter_keys.items()}
+        return EpisodeSet(
+            [e for e in self if e.name in keep],
+            self.meta,
+            filter_keys=masks,
+            attrs=self.attrs,
+            file_attrs=self.file_attrs,
+            path=self.path,
+        )
 
 
 def demo_sort_key(name: str) -> tuple[str, int, str]:

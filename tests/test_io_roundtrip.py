@@ -273,6 +273,9 @@ def test_subset_by_filter_key(robomimic_file: Path, tmp_path: Path) -> None:
     write_robomimic(train, out)
     back = read_robomimic(out)
     assert back.names == ["demo_0", "demo_10"]
+    assert back.filter_keys["train"] == ["demo_0", "demo_10"]
+    assert set(back.filter_keys["valid"]) <= {"demo_0", "demo_10"}  # restricted to the demos kept
+    assert back.file_attrs.keys() == episodes.file_attrs.keys()
     with h5py.File(out, "r") as f:
         assert int(f["data"].attrs["total"]) == 21
     np.testing.assert_array_equal(back["demo_10"].actions, episodes["demo_10"].actions)

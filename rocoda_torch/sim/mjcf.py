@@ -7,7 +7,7 @@ import numpy as np
 from .panda import arm_actuator_xml, arm_body_xml, arm_defaults_xml
 
 TABLE_TOP = 0.8  # metres above the floor, as in robosuite's table-top tasks
-TIMESTEP = 0.002
+TIMESTEP = 0.0025  # 400 Hz physics, 20 substeps per control step (robosuite uses 500 Hz; see docs/tasks.md)
 CONTROL_HZ = 20.0
 
 # Textures made by MuJoCo's builtin generators (no files), for held-out appearance tests.

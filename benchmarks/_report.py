@@ -1,0 +1,58 @@
+"""Shared by the benchmark scripts: machine description, a markdown table, the RESULT lines."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
+
+
+def pin_to_one_core() -> str:
+    """Run on a single core so per-core figures mean what they say."""
+    if hasattr(os, "sched_setaffinity"):
+        core = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {core})
+        return f"pinned to core {core}"
+    return "not pinned (no sched_setaffinity)"
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import mujoco
+
+    gl = os.environ.get("MUJOCO_GL", "default")
+    return (
+        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, mujoco {mujoco.__version__}, "
+        f"MUJOCO_GL={gl}, {datetime.date.today().isoformat()}"
+    )
+
+
+def table(header: list[str], rows: list[list[object]]) -> str:
+    cells = [header] + [[str(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    fmt = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
+    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
+    return "\n".join([fmt(cells[0]), sep] + [fmt(r) for r in cells[1:]])
+
+
+def report(script: str, title: str, body: str, results: dict[str, float], quick: bool) -> None:
+    """Print the table, write it to docs/benchmarks/<script>.md, end with RESULT lines."""
+    mode = "quick run (--quick)" if quick else "full run"
+    text = f"# {title}\n\nMeasured on: {machine()}; {mode}.\nRegenerate with `python benchmarks/{script}.py`.\n\n{body}\n"
+    print(text)
+    DOCS.mkdir(parents=True, exist_ok=True)
+    tmp = DOCS / f".{script}.md.partial"
+    tmp.write_text(text)
+    os.replace(tmp, DOCS / f"{script}.md")
+    for name, value in results.items():
+        print(f"RESULT {name}={value:.4g}")
