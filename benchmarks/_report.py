@@ -40,7 +40,7 @@ def machine() -> str:
 def table(header: list[str], rows: list[list[object]]) -> str:
     cells = [header] + [[str(c) for c in r] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
-    fmt = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
+    fmt = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) + " |"
     sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
     return "\n".join([fmt(cells[0]), sep] + [fmt(r) for r in cells[1:]])
 
@@ -48,7 +48,8 @@ def table(header: list[str], rows: list[list[object]]) -> str:
 def report(script: str, title: str, body: str, results: dict[str, float], quick: bool) -> None:
     """Print the table, write it to docs/benchmarks/<script>.md, end with RESULT lines."""
     mode = "quick run (--quick)" if quick else "full run"
-    text = f"# {title}\n\nMeasured on: {machine()}; {mode}.\nRegenerate with `python benchmarks/{script}.py`.\n\n{body}\n"
+    rerun = f"Regenerate with `python benchmarks/{script}.py`."
+    text = f"# {title}\n\nMeasured on: {machine()}; {mode}.\n{rerun}\n\n{body}\n"
     print(text)
     DOCS.mkdir(parents=True, exist_ok=True)
     tmp = DOCS / f".{script}.md.partial"

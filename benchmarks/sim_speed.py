@@ -6,11 +6,11 @@ from __future__ import annotations
 import argparse
 import time
 
-import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 import mujoco
 import numpy as np
-
 from _report import pin_to_one_core, report, table
+
+import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.record import record_expert
 from rocoda_torch.sim.tasks import TASKS, make_task
@@ -28,7 +28,9 @@ def timed(fn, min_seconds: float) -> float:
             return n / elapsed
 
 
-def control_speed(env: TaskEnv, actions: np.ndarray, initial: np.ndarray, seconds: float) -> tuple[float, float]:
+def control_speed(
+    env: TaskEnv, actions: np.ndarray, initial: np.ndarray, seconds: float
+) -> tuple[float, float]:
     """Control steps/s of our env replaying expert actions, and bare mj_step substeps/s on the same model."""
     state = {"t": 0}
 
@@ -78,30 +80,48 @@ def main() -> None:
         ctrl_rate, bare_phys = control_speed(env, ep.actions, ep.states[0], seconds)
         env.set_state(ep.states[len(ep) // 2])
         rows.append(
-            [name, f"{ctrl_rate:,.0f}", f"{ctrl_rate * env.substeps:,.0f}", f"{bare_phys:,.0f}",
-             f"{bare_phys / env.substeps:,.0f}", f"{bare_phys / (ctrl_rate * env.substeps):.2f}"]
+            [
+                name,
+                f"{ctrl_rate:,.0f}",
+                f"{ctrl_rate * env.substeps:,.0f}",
+                f"{bare_phys:,.0f}",
+                f"{bare_phys / env.substeps:,.0f}",
+                f"{bare_phys / (ctrl_rate * env.substeps):.2f}",
+            ]
         )
         if name == "stack_three":
             results["control_steps_per_s"] = ctrl_rate
         for camera in env.task.cameras:
             for size in (84, 128):
                 ours, bare = render_speed(env, camera, size, seconds / 2)
-                render_rows.append([name, camera, f"{size}x{size}", f"{ours:,.0f}", f"{bare:,.0f}", f"{bare / ours:.2f}"])
+                render_rows.append(
+                    [name, camera, f"{size}x{size}", f"{ours:,.0f}", f"{bare:,.0f}", f"{bare / ours:.2f}"]
+                )
                 if name == "stack_three" and camera == "agentview" and size == 84:
                     results["render_fps_84"] = ours
                     results["render_ratio_vs_bare"] = bare / ours
         env.scene.close()
     body = (
         f"One process, {pinned}. Control steps replay a recorded expert demo (delta end-effector actions, "
-        f"{env.substeps} physics substeps of {env.model.opt.timestep * 1000:.0f} ms each per 20 Hz control step); "
+        f"{env.substeps} physics substeps of {env.model.opt.timestep * 1000:.1f} ms each per 20 Hz "
+        "control step); "
         "bare figures run `mujoco.mj_step` on the same model.\n\n"
         + table(
-            ["task", "control steps/s", "physics steps/s (ours)", "bare mj_step steps/s",
-             "bare control-equivalent steps/s", "bare / ours"],
+            [
+                "task",
+                "control steps/s",
+                "physics steps/s (ours)",
+                "bare mj_step steps/s",
+                "bare control-equivalent steps/s",
+                "bare / ours",
+            ],
             rows,
         )
-        + "\n\nRendering (shadows off, as Scene renders by default; bare `mujoco.Renderer` given the same flags):\n\n"
-        + table(["task", "camera", "size", "Scene.render fps", "bare Renderer fps", "bare / ours"], render_rows)
+        + "\n\nRendering (shadows off, as Scene renders by default; bare `mujoco.Renderer` given the "
+        "same flags):\n\n"
+        + table(
+            ["task", "camera", "size", "Scene.render fps", "bare Renderer fps", "bare / ours"], render_rows
+        )
         + "\n\nTargets: control steps/s >= 1,000 on stack_three on one core; rendering within 1.3x of bare."
     )
     report("sim_speed", "Simulator speed", body, results, args.quick)

@@ -72,7 +72,9 @@ class ArmController:
         self.dof_idx = np.array([m.jnt_dofadr[j] for j in jid])
         fid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in names.fingers]
         self.finger_qpos_idx = np.array([m.jnt_qposadr[j] for j in fid])
-        self.act_idx = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in names.actuators])
+        self.act_idx = np.array(
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in names.actuators]
+        )
         self.grip_act_idx = np.array(
             [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in names.gripper_actuators]
         )
@@ -144,7 +146,9 @@ class ArmController:
         mujoco.mj_jacSite(m, data, self._jacp, self._jacr, self.site)
         J = np.vstack((self._jacp[:, self.dof_idx], self._jacr[:, self.dof_idx]))
         current = self.eef_pose(data)
-        err = np.concatenate((goal[:3, 3] - current[:3, 3], axis_angle_between(current[:3, :3], goal[:3, :3])))
+        err = np.concatenate(
+            (goal[:3, 3] - current[:3, 3], axis_angle_between(current[:3, :3], goal[:3, :3]))
+        )
         JJt = J @ J.T + (DAMPING**2) * np.eye(6)
         J_pinv = J.T @ np.linalg.solve(JJt, np.eye(6))
         dq = J_pinv @ err

@@ -37,7 +37,7 @@ class TaskEnv:
         self.model = mujoco.MjModel.from_xml_string(task.build_xml())
         self.scene = Scene(self.model, arms=task.arms, objects=task.objects, fixtures=task.fixtures)
         self.controllers = {arm: ArmController(self.scene, arm) for arm in task.arms}
-        self.substeps = int(round(1.0 / (CONTROL_HZ * TIMESTEP)))
+        self.substeps = round(1.0 / (CONTROL_HZ * TIMESTEP))
         self.dims_per_arm = 8 if action_kind == "joint" else 7
         self.t = 0
 
@@ -60,7 +60,12 @@ class TaskEnv:
             env_args={
                 "env_name": f"rocoda/{self.task.name}",
                 "type": "rocoda",
-                "env_kwargs": {"task": self.task.name, "control_freq": CONTROL_HZ, "action_kind": self.action_kind},
+                "env_kwargs": {
+                    "task": self.task.name,
+                    "task_config": self.task.config(),
+                    "control_freq": CONTROL_HZ,
+                    "action_kind": self.action_kind,
+                },
             },
             entities=self.scene.entities,
             cameras=self.task.cameras,

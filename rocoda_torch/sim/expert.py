@@ -63,7 +63,7 @@ class Hold:
 
 @dataclass
 class WaitUntil:
-    condition: Callable[["TaskEnv"], bool]
+    condition: Callable[[TaskEnv], bool]
     gripper: float
     max_steps: int = 200
 
@@ -72,7 +72,7 @@ class WaitUntil:
 class Do:
     """Runs a side effect (such as remembering a grasp offset) and takes no control step."""
 
-    effect: Callable[["TaskEnv"], None]
+    effect: Callable[[TaskEnv], None]
 
 
 Step = MoveTo | Hold | WaitUntil | Do

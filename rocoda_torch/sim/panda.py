@@ -167,7 +167,8 @@ def _finger_xml(names: ArmNames, side: int) -> str:
         f'<body name="{body}" pos="0 0 0.0584" gravcomp="1">'
         f'<joint name="{joint}" type="slide" axis="0 {side} 0" range="0 {FINGER_TRAVEL}" damping="5" '
         f'armature="0.01"/>'
-        f'<geom name="{body}_geom" type="box" size="0.01 0.006 0.026" pos="0 {side * 0.012} 0.026" mass="0.05" '
+        f'<geom name="{body}_geom" type="box" size="0.01 0.006 0.026" pos="0 {side * 0.012} 0.026" '
+        f'mass="0.05" '
         f'rgba="0.25 0.25 0.28 1" class="rocoda_finger"/>'
         f"</body>"
     )
@@ -176,13 +177,13 @@ def _finger_xml(names: ArmNames, side: int) -> str:
 def arm_actuator_xml(prefix: str) -> str:
     names = ArmNames(prefix)
     parts = []
-    for i, (joint, act) in enumerate(zip(names.joints, names.actuators)):
+    for i, (joint, act) in enumerate(zip(names.joints, names.actuators, strict=True)):
         lo, hi = JOINT_LIMITS[i]
         parts.append(
             f'<position name="{act}" joint="{joint}" kp="{KP[i]}" kv="{KV[i]}" ctrlrange="{lo} {hi}" '
             f'forcerange="-150 150"/>'
         )
-    for joint, act in zip(names.fingers, names.gripper_actuators):
+    for joint, act in zip(names.fingers, names.gripper_actuators, strict=True):
         parts.append(
             f'<position name="{act}" joint="{joint}" kp="800" kv="20" ctrlrange="0 {FINGER_TRAVEL}" '
             f'forcerange="-25 25"/>'

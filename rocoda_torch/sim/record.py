@@ -90,7 +90,9 @@ def collect_expert_demos(
     episodes: list[Episode] = []
     attempts = 0
     while len(episodes) < num_demos and attempts < max_attempts:
-        att = record_expert(env, seed, attempts, cameras=cams, image_size=image_size, name=f"demo_{len(episodes)}")
+        att = record_expert(
+            env, seed, attempts, cameras=cams, image_size=image_size, name=f"demo_{len(episodes)}"
+        )
         attempts += 1
         if att.success:
             episodes.append(att.episode)
@@ -177,4 +179,3 @@ class _Recorder:
             datagen=datagen,
             provenance=provenance,
         )
-

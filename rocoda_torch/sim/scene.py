@@ -14,6 +14,7 @@ import numpy as np
 from ..episodes import Entity
 from .panda import ArmNames
 
+
 @dataclass(frozen=True)
 class Contact:
     """One contact between two entities; `depth` > 0 is penetration in metres."""
@@ -255,7 +256,13 @@ class Scene:
         return r
 
     def render(
-        self, camera: str, height: int = 84, width: int = 84, *, depth: bool = False, segmentation: bool = False
+        self,
+        camera: str,
+        height: int = 84,
+        width: int = 84,
+        *,
+        depth: bool = False,
+        segmentation: bool = False,
     ) -> np.ndarray:
         """RGB uint8 (H, W, 3) from a named camera; depth float32 (H, W) metres, or segmentation
         int32 (H, W, 2) [object id, object type], when asked."""

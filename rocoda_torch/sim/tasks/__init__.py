@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 from .base import Placement, Subtask, Task
+from .pick_place import PickPlace
 from .stack_three import StackThree
 
-TASKS: dict[str, type[Task]] = {"stack_three": StackThree}
+TASKS: dict[str, type[Task]] = {"stack_three": StackThree, "pick_place": PickPlace}
 DEFAULT_TASK = "stack_three"
 
 
-def make_task(name: str) -> Task:
+def make_task(name: str, **config) -> Task:
+    """A built-in task by name; `config` are its constructor arguments (see each task's `config()`)."""
     try:
-        return TASKS[name]()
+        cls = TASKS[name]
     except KeyError:
         raise KeyError(f"unknown task {name!r}; built-in tasks are {sorted(TASKS)}") from None
+    return cls(**config)
 
 
 __all__ = ["DEFAULT_TASK", "TASKS", "Placement", "Subtask", "Task", "make_task"]

@@ -86,6 +86,10 @@ class Task(ABC):
         for name, (pos, quat) in drawn.items():
             scene.set_object_pose(name, pos, quat)
 
+    def config(self) -> dict:
+        """The constructor arguments that make this variant (recorded in env_args to rebuild it)."""
+        return {}
+
     def signal_names(self) -> tuple[str, ...]:
         return tuple(s.signal for s in self.subtasks if s.signal is not None)
 

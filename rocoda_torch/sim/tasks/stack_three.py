@@ -7,7 +7,18 @@ import math
 
 import numpy as np
 
-from ..expert import CLOSE, OPEN, ArmProgram, Do, Expert, Hold, MoveTo, gripper_yaw, nearest_symmetric_yaw, top_down
+from ..expert import (
+    CLOSE,
+    OPEN,
+    ArmProgram,
+    Do,
+    Expert,
+    Hold,
+    MoveTo,
+    gripper_yaw,
+    nearest_symmetric_yaw,
+    top_down,
+)
 from ..mjcf import TABLE_TOP, box_object_xml, camera_xml, world_xml
 from ..scene import Scene
 from .base import Placement, Subtask, Task
@@ -15,7 +26,11 @@ from .base import Placement, Subtask, Task
 HALF = 0.021  # cube half size (robosuite's stack cubes are 0.02-0.025)
 ARM = "robot0"
 ORDER = ("cube_red", "cube_green", "cube_blue")  # bottom to top
-COLOURS = {"cube_red": (0.85, 0.12, 0.1, 1), "cube_green": (0.1, 0.7, 0.2, 1), "cube_blue": (0.12, 0.25, 0.85, 1)}
+COLOURS = {
+    "cube_red": (0.85, 0.12, 0.1, 1),
+    "cube_green": (0.1, 0.7, 0.2, 1),
+    "cube_blue": (0.12, 0.25, 0.85, 1),
+}
 
 
 def agentview_xml() -> str:
@@ -68,7 +83,7 @@ class StackThree(Task):
         )
 
     def placements(self) -> dict[str, Placement]:
-        box = dict(x=(-0.12, 0.12), y=(-0.16, 0.16), z=HALF, radius=0.045)
+        box = {"x": (-0.12, 0.12), "y": (-0.16, 0.16), "z": HALF, "radius": 0.045}
         return {n: Placement(**box) for n in ORDER}
 
     def signals(self, scene: Scene) -> dict[str, bool]:
