@@ -36,6 +36,7 @@ JOINT_LIMITS = (
 READY_Q = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
 FINGER_TRAVEL = 0.04  # metres per finger
 HAND_TO_TCP = 0.1034  # flange to the point between the fingertips
+EYE_POS = (0.065, 0.0, 0.06)  # wrist camera, in the hand frame: beside the palm, below its edge
 # Position-servo gains per joint, stiff enough that the arm covers most of a commanded delta within one
 # 50 ms control step (as robosuite's OSC does); the shoulder carries the most inertia.
 KP = (4800.0, 4800.0, 4000.0, 4000.0, 2000.0, 1600.0, 1200.0)
@@ -88,7 +89,7 @@ class ArmNames:
 
 
 def _fmt(values) -> str:
-    return " ".join(f"{v:.6g}" for v in values)
+    return " ".join(f"{v:.12g}" for v in values)
 
 
 def _axis_angle_quat(axis: tuple[float, float, float], angle: float) -> tuple[float, ...]:
@@ -138,7 +139,7 @@ def arm_body_xml(prefix: str, base_pos, base_yaw: float = 0.0, colour: str = "0.
         f'<geom name="{prefix}hand_geom" type="box" size="0.02 0.09 0.025" pos="0 0 0.03" mass="0.6" '
         f'rgba="{colour}" class="rocoda_arm"/>'
         f'<site name="{names.tcp_site}" pos="0 0 {HAND_TO_TCP}" size="0.005" rgba="1 0 0 0.5" group="4"/>'
-        f'<camera name="{names.eye_camera}" pos="0.07 0 0.01" xyaxes="{_EYE_XYAXES}" fovy="75"/>'
+        f'<camera name="{names.eye_camera}" pos="{_fmt(EYE_POS)}" xyaxes="{_EYE_XYAXES}" fovy="75"/>'
         + _finger_xml(names, +1)
         + _finger_xml(names, -1)
     )
@@ -148,7 +149,7 @@ def arm_body_xml(prefix: str, base_pos, base_yaw: float = 0.0, colour: str = "0.
 
 def _eye_xyaxes() -> str:
     # The wrist camera sits beside the hand and looks at the fingertip point (cameras look along -z).
-    pos, target, up = np.array([0.07, 0, 0.01]), np.array([0.0, 0, HAND_TO_TCP]), np.array([-1.0, 0, 0])
+    pos, target, up = np.array(EYE_POS), np.array([0.0, 0, HAND_TO_TCP + 0.05]), np.array([-1.0, 0, 0])
     back = (pos - target) / np.linalg.norm(pos - target)
     x = np.cross(up, back)
     x /= np.linalg.norm(x)
@@ -203,3 +204,32 @@ def arm_defaults_xml() -> str:
 
 def ready_qpos() -> np.ndarray:
     return np.array(READY_Q, dtype=np.float64)
+
+
+def arm_urdf() -> str:
+    """The same kinematic chain as URDF (base -> link1..7 -> hand -> tcp), for pytorch-kinematics.
+
+    URDF rather than MJCF because pytorch-kinematics 0.10's MJCF parser does not accept the joint-type
+    enums of mujoco 4; the chain is generated from the same DH table, so the two models cannot drift apart.
+    """
+    links = ['<link name="base"/>']
+    joints = []
+    parent = "base"
+    for i, (a, d, alpha) in enumerate(DH):
+        child = f"link{i + 1}"
+        lo, hi = JOINT_LIMITS[i]
+        links.append(f'<link name="{child}"/>')
+        joints.append(
+            f'<joint name="joint{i + 1}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
+            f'<origin xyz="{_fmt(_link_origin(a, d, alpha))}" rpy="{alpha:.9g} 0 0"/><axis xyz="0 0 1"/>'
+            f'<limit lower="{lo}" upper="{hi}" effort="87" velocity="2.175"/></joint>'
+        )
+        parent = child
+    links += ['<link name="hand"/>', '<link name="tcp"/>']
+    joints.append(
+        f'<joint name="hand_joint" type="fixed"><parent link="link7"/><child link="hand"/>'
+        f'<origin xyz="0 0 {FLANGE_D}" rpy="0 0 {-math.pi / 4:.9g}"/></joint>'
+        f'<joint name="tcp_joint" type="fixed"><parent link="hand"/><child link="tcp"/>'
+        f'<origin xyz="0 0 {HAND_TO_TCP}" rpy="0 0 0"/></joint>'
+    )
+    return '<robot name="rocoda_panda">' + "".join(links + joints) + "</robot>"

@@ -5,8 +5,9 @@ from __future__ import annotations
 from .base import Placement, Subtask, Task
 from .pick_place import PickPlace
 from .stack_three import StackThree
+from .transport import Transport
 
-TASKS: dict[str, type[Task]] = {"stack_three": StackThree, "pick_place": PickPlace}
+TASKS: dict[str, type[Task]] = {"stack_three": StackThree, "pick_place": PickPlace, "transport": Transport}
 DEFAULT_TASK = "stack_three"
 
 
