@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import os
+
+# Headless rendering unless the caller chose a backend; must precede the first mujoco import.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import argparse
 import time
 
 import numpy as np
 from _report import report, table
 
-import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.record import record_expert
 from rocoda_torch.sim.tasks import TASKS, make_task

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
+# Offscreen rendering for every test; must be set before the first mujoco import.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import json
 from pathlib import Path
 
