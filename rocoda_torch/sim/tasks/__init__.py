@@ -20,4 +20,16 @@ def make_task(name: str, **config) -> Task:
     return cls(**config)
 
 
-__all__ = ["DEFAULT_TASK", "TASKS", "Placement", "Subtask", "Task", "make_task"]
+__all__ = ["DEFAULT_TASK", "TASKS", "Placement", "Subtask", "Task", "make_task", "task_from_env_args"]
+
+
+def task_from_env_args(env_args: dict) -> Task:
+    """The built-in task variant that recorded a dataset, from its `env_args` (as `TaskEnv.meta` writes)."""
+    kwargs = env_args.get("env_kwargs", {}) if isinstance(env_args, dict) else {}
+    name = kwargs.get("task")
+    if name not in TASKS:
+        raise ValueError(
+            f"env_args do not name a built-in task (env_name {env_args.get('env_name')!r}); "
+            f"built-in tasks are {sorted(TASKS)}"
+        )
+    return make_task(name, **kwargs.get("task_config", {}))

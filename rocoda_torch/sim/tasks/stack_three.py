@@ -83,7 +83,8 @@ class StackThree(Task):
         )
 
     def placements(self) -> dict[str, Placement]:
-        box = {"x": (-0.12, 0.12), "y": (-0.16, 0.16), "z": HALF, "radius": 0.045}
+        # Apart enough that the palm (0.18 m long) never brushes the tower while grasping the next cube.
+        box = {"x": (-0.12, 0.12), "y": (-0.18, 0.18), "z": HALF, "radius": 0.065}
         return {n: Placement(**box) for n in ORDER}
 
     def signals(self, scene: Scene) -> dict[str, bool]:

@@ -1,0 +1,248 @@
+"""Causal graphs per phase per arm, as adjacency matrices over the stateful entities (arms and objects;
+fixtures have no state to resample), declared by the user or inferred from the source demos in MuJoCo.
+
+For several arms the joint graph at a step is `A = (A1 or A2) or (A1 or A2)^T` over the phases each arm
+is in; its connected components are the partitions, and a partition that holds an arm is never resampled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..episodes import EpisodeMeta, EpisodeSet
+from ..sim.scene import Scene
+from .phases import PhaseTable
+
+Partition = frozenset  # of entity names
+
+# After a gripper event, the contacts it causes (a grasp closing, a release) show up within this many steps.
+EVENT_LOOKAHEAD = 10
+
+
+@dataclass
+class CausalGraphs:
+    entities: tuple[str, ...]  # stateful entities, arms first
+    arms: tuple[str, ...]
+    adjacency: dict[str, np.ndarray]  # arm -> (n_phases, E, E) bool; [k, i, j]: j depends on i in phase k
+    origin: str = "declared"
+
+    def __post_init__(self) -> None:
+        E = len(self.entities)
+        for arm in self.arms:
+            a = self.adjacency[arm]
+            if a.ndim != 3 or a.shape[1:] != (E, E):
+                raise ValueError(f"adjacency of {arm!r} must have shape (phases, {E}, {E}), got {a.shape}")
+
+    @property
+    def phase_counts(self) -> dict[str, int]:
+        return {arm: int(self.adjacency[arm].shape[0]) for arm in self.arms}
+
+    def joint(self, phases: Sequence[int]) -> np.ndarray:
+        """The symmetric joint graph when arm i is in phase `phases[i]`."""
+        A = np.zeros((len(self.entities),) * 2, dtype=bool)
+        for arm, k in zip(self.arms, phases, strict=True):
+            A |= self.adjacency[arm][k]
+        return A | A.T
+
+    def partitions(self, phases: Sequence[int]) -> list[Partition]:
+        return components(self.joint(phases), self.entities)
+
+    def resampleable(self, phase_tuples: Iterable[Sequence[int]]) -> list[Partition]:
+        """Partitions without an arm that are independent in every one of the given phase combinations
+        (the components of the union of their joint graphs), e.g. for a window crossing a boundary."""
+        A = np.zeros((len(self.entities),) * 2, dtype=bool)
+        for phases in phase_tuples:
+            A |= self.joint(phases)
+        arms = set(self.arms)
+        return [p for p in components(A, self.entities) if not (p & arms)]
+
+    def describe(self) -> str:
+        """One line per arm and phase with its dependent groups, for a user to inspect and override."""
+        lines = [f"causal graphs ({self.origin}) over {', '.join(self.entities)}"]
+        for arm in self.arms:
+            for k in range(self.phase_counts[arm]):
+                groups = [sorted(p) for p in self.arm_groups(arm, k)]
+                lines.append(f"  {arm} phase {k}: " + "  ".join("{" + ", ".join(g) + "}" for g in groups))
+        return "\n".join(lines)
+
+    def arm_groups(self, arm: str, k: int) -> list[Partition]:
+        """Groups of dependent entities of one arm in one phase (the arm's own group always listed)."""
+        A = self.adjacency[arm][k]
+        return [p for p in components(A | A.T, self.entities) if len(p) > 1 or arm in p]
+
+    def to_spec(self) -> dict[str, list[list[list[str]]]]:
+        """The declared form (see `declared`) of these graphs, ready to edit and pass back."""
+        return {
+            arm: [[sorted(p) for p in self.arm_groups(arm, k)] for k in range(self.phase_counts[arm])]
+            for arm in self.arms
+        }
+
+    @classmethod
+    def declared(
+        cls,
+        spec: Mapping[str, Sequence[Sequence[Sequence[str]]] | Mapping[int, Sequence[Sequence[str]]]],
+        entities: Sequence[str],
+        arms: Sequence[str],
+        phase_counts: Mapping[str, int],
+    ) -> CausalGraphs:
+        """Graphs from `{arm: [groups of phase 0, groups of phase 1, ...]}` (or `{arm: {phase: groups}}`),
+        each group a list of entity names that depend on each other in that phase. Every phase of every arm
+        must be given and must put the arm in a group; entities not named are independent."""
+        entities, arms = tuple(entities), tuple(arms)
+        index = {e: i for i, e in enumerate(entities)}
+        unknown_arms = sorted(set(spec) - set(arms))
+        if unknown_arms:
+            raise ValueError(f"causal spec names unknown arms {unknown_arms}; arms are {list(arms)}")
+        adjacency = {}
+        for arm in arms:
+            if arm not in spec:
+                raise ValueError(f"causal spec has no phases for arm {arm!r}")
+            per_phase = _phase_groups(spec[arm], arm, phase_counts[arm])
+            A = np.zeros((phase_counts[arm], len(entities), len(entities)), dtype=bool)
+            for k, groups in enumerate(per_phase):
+                named = {e for g in groups for e in g}
+                bad = sorted(named - set(index))
+                if bad:
+                    raise ValueError(
+                        f"causal spec, {arm} phase {k}: unknown entities {bad}; known: {list(entities)}"
+                    )
+                if not any(arm in g for g in groups):
+                    raise ValueError(f"causal spec, {arm} phase {k}: no group holds the arm {arm!r}")
+                for g in groups:
+                    ids = [index[e] for e in g]
+                    for i in ids:
+                        A[k, i, ids] = True
+            adjacency[arm] = A
+        return cls(entities, arms, adjacency, origin="declared")
+
+
+def _phase_groups(value, arm: str, count: int) -> list[Sequence[Sequence[str]]]:
+    if isinstance(value, Mapping):
+        bad = sorted(k for k in value if not (isinstance(k, int) and 0 <= k < count))
+        if bad:
+            raise ValueError(f"causal spec, {arm}: unknown phases {bad}; the data has phases 0..{count - 1}")
+        missing = [k for k in range(count) if k not in value]
+        if missing:
+            raise ValueError(f"causal spec, {arm}: phases {missing} are not given")
+        return [value[k] for k in range(count)]
+    value = list(value)
+    if len(value) != count:
+        raise ValueError(f"causal spec, {arm}: {len(value)} phases given, the data has {count}")
+    return value
+
+
+def components(A: np.ndarray, names: Sequence[str]) -> list[Partition]:
+    """Connected components of a symmetric adjacency matrix, in order of their first member."""
+    seen = np.zeros(len(names), dtype=bool)
+    out = []
+    for start in range(len(names)):
+        if seen[start]:
+            continue
+        stack, members = [start], []
+        seen[start] = True
+        while stack:
+            i = stack.pop()
+            members.append(i)
+            for j in np.flatnonzero(A[i] & ~seen):
+                seen[j] = True
+                stack.append(int(j))
+        out.append(Partition(names[i] for i in members))
+    return out
+
+
+def stateful_entities(meta: EpisodeMeta) -> tuple[str, ...]:
+    arms = [e.name for e in meta.entities if e.kind == "arm"]
+    objects = [e.name for e in meta.entities if e.kind == "object"]
+    return tuple(arms + objects)
+
+
+def infer_graphs(
+    episodes: EpisodeSet,
+    phases: PhaseTable,
+    scene: Scene,
+    *,
+    contact_tol: float = 0.0,
+) -> CausalGraphs:
+    """Graphs from the source demos' contacts in MuJoCo, unioned over the comparable demos.
+
+    In phase k of arm r, the arm depends on everything connected to it by contacts during the phase and
+    at its closing event (what the gripper or the held object touches within `EVENT_LOOKAHEAD` steps after
+    the gripper closes or opens: the phase's target), and objects resting on each other depend on each
+    other. Objects moved by nothing
+    the arm touches stay independent of it.
+    """
+    entities = stateful_entities(episodes.meta)
+    arms = phases.arms
+    index = {e: i for i, e in enumerate(entities)}
+    scene_to_graph = np.array([index.get(e.name, -1) for e in scene.entities])
+    E = len(entities)
+    adjacency = {arm: np.zeros((phases.counts[arm], E, E), dtype=bool) for arm in arms}
+    is_object = np.array([e not in arms for e in entities])
+    for name in phases.comparable:
+        ep = episodes[name]
+        touching = _contact_graphs(ep.states, scene, scene_to_graph, E, contact_tol)  # (T, E, E)
+        T = len(ep)
+        for arm in arms:
+            for k in range(phases.counts[arm]):
+                s, e = phases.phases[name][arm].span(k)
+                # Contacts of the previous event (fingers letting go) linger into a phase's first steps;
+                # they belong to the previous phase, whose window reaches this far.
+                if k > 0:
+                    s = min(s + EVENT_LOOKAHEAD, e - 1)
+                window = touching[s : min(e + EVENT_LOOKAHEAD, T)].any(axis=0)
+                during = touching[s:e].any(axis=0)
+                group = _arm_group(window, index[arm], [index[o] for o in arms if o != arm])
+                A = adjacency[arm][k]
+                A[np.ix_(group, group)] = True
+                # Objects in contact with each other during the phase move together if resampled.
+                A |= during & is_object[:, None] & is_object[None, :]
+    return CausalGraphs(entities, arms, adjacency, origin="inferred")
+
+
+def _arm_group(window: np.ndarray, arm: int, others: list[int]) -> list[int]:
+    """The arm's contact component over a phase, not routed through other arms (an arm touching two
+    things at different times does not make them depend on each other), plus any other arm that touches
+    a member directly (a handover)."""
+    W = window.copy()
+    W[others, :] = False
+    W[:, others] = False
+    W[arm, arm] = True
+    members = {arm}
+    frontier = [arm]
+    while frontier:
+        i = frontier.pop()
+        for j in np.flatnonzero(W[i]):
+            if int(j) not in members:
+                members.add(int(j))
+                frontier.append(int(j))
+    group = sorted(members)
+    members |= {o for o in others if window[o, group].any()}
+    return sorted(members)
+
+
+def _contact_graphs(
+    states: np.ndarray, scene: Scene, scene_to_graph: np.ndarray, E: int, tol: float
+) -> np.ndarray:
+    """(T, E, E) symmetric contact adjacency between stateful entities at each recorded state."""
+    out = np.zeros((len(states), E, E), dtype=bool)
+    for t, state in enumerate(states):
+        scene.set_state(state)
+        pairs = scene.contact_pairs()
+        if len(pairs) == 0:
+            continue
+        e1 = scene_to_graph[np.where(pairs[:, 0] >= 0, pairs[:, 0], 0).astype(int)]
+        e2 = scene_to_graph[np.where(pairs[:, 1] >= 0, pairs[:, 1], 0).astype(int)]
+        valid = (
+            (pairs[:, 0] >= 0)
+            & (pairs[:, 1] >= 0)
+            & (e1 >= 0)
+            & (e2 >= 0)
+            & (e1 != e2)
+            & (pairs[:, 2] >= tol)
+        )
+        out[t, e1[valid], e2[valid]] = True
+        out[t, e2[valid], e1[valid]] = True
+    return out

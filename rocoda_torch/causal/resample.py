@@ -1,0 +1,271 @@
+"""Counterfactual states: the partitions the arms do not touch, taken from other demos in the same phase.
+
+Time is cut into joint segments, the stretches where every arm stays in one phase. A source frame maps to
+the donor frame at the same progress through the donor's matching segment (same phase per arm, same
+occurrence), so a resampled partition follows the donor's own continuous motion: within a phase nothing
+jumps, and across a boundary a partition that is independent on both sides follows the donor across its
+own boundary. The arms' states (and anything that depends on them) are never changed.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..episodes import EpisodeSet
+from ..sim.scene import Scene
+from .graphs import CausalGraphs, Partition
+from .phases import PhaseTable
+from .validate import CounterfactualValidator, Verdict
+
+
+@dataclass(frozen=True)
+class Segment:
+    start: int
+    end: int
+    phases: tuple[int, ...]
+    occurrence: int  # how many earlier segments of the episode had the same phases
+
+
+def joint_segments(labels: np.ndarray) -> list[Segment]:
+    """Maximal runs of constant per-arm phase labels (T, n_arms)."""
+    T = len(labels)
+    cuts = [0, *(np.flatnonzero(np.any(labels[1:] != labels[:-1], axis=1)) + 1).tolist(), T]
+    seen: dict[tuple[int, ...], int] = defaultdict(int)
+    out = []
+    for s, e in itertools.pairwise(cuts):
+        key = tuple(int(x) for x in labels[s])
+        out.append(Segment(s, e, key, seen[key]))
+        seen[key] += 1
+    return out
+
+
+@dataclass
+class Assignment:
+    """One resampled partition over a range of source frames, taken from `donor`."""
+
+    partition: tuple[str, ...]
+    donor: str
+    start: int
+    end: int
+
+
+@dataclass
+class Counterfactual:
+    source: str
+    frames: np.ndarray  # source frame indices the states are for
+    states: np.ndarray  # (len(frames), S)
+    assignments: list[Assignment] = field(default_factory=list)
+    kept: list[tuple[str, ...]] = field(default_factory=list)  # resampleable, but no donor validated
+
+
+@dataclass
+class RejectionStats:
+    """Donor draws per joint phase: accepted, rejected by reason, and partitions left as in the source."""
+
+    draws: dict[tuple[int, ...], int] = field(default_factory=lambda: defaultdict(int))
+    accepted: dict[tuple[int, ...], int] = field(default_factory=lambda: defaultdict(int))
+    rejected: dict[tuple[int, ...], dict[str, int]] = field(
+        default_factory=lambda: defaultdict(lambda: defaultdict(int))
+    )
+    kept: dict[tuple[int, ...], int] = field(default_factory=lambda: defaultdict(int))
+
+    def rejection_rate(self, phases: tuple[int, ...]) -> float:
+        n = self.draws.get(phases, 0)
+        return 0.0 if n == 0 else 1.0 - self.accepted.get(phases, 0) / n
+
+    def table(self, arms: Sequence[str]) -> list[dict]:
+        rows = []
+        for key in sorted(self.draws):
+            rows.append(
+                {
+                    "phases": dict(zip(arms, key, strict=True)),
+                    "draws": self.draws[key],
+                    "accepted": self.accepted.get(key, 0),
+                    "rejection_rate": round(self.rejection_rate(key), 4),
+                    "rejected": dict(self.rejected.get(key, {})),
+                    "kept_from_source": self.kept.get(key, 0),
+                }
+            )
+        return rows
+
+    def merge(self, other: RejectionStats) -> None:
+        for key, n in other.draws.items():
+            self.draws[key] += n
+        for key, n in other.accepted.items():
+            self.accepted[key] += n
+        for key, n in other.kept.items():
+            self.kept[key] += n
+        for key, reasons in other.rejected.items():
+            for reason, n in reasons.items():
+                self.rejected[key][reason] += n
+
+
+class CounterfactualSampler:
+    """Draws validated counterfactuals of the comparable episodes of a set."""
+
+    def __init__(
+        self,
+        episodes: EpisodeSet,
+        phases: PhaseTable,
+        graphs: CausalGraphs,
+        scene: Scene,
+        validator: CounterfactualValidator,
+        *,
+        max_draws: int = 8,
+    ) -> None:
+        self.graphs, self.scene, self.validator, self.max_draws = graphs, scene, validator, max_draws
+        self.names = phases.comparable
+        if len(self.names) < 2:
+            raise ValueError(
+                f"counterfactual resampling needs at least two comparable demos, got {len(self.names)}"
+                + (f"\n{phases.report()}" if phases.excluded else "")
+            )
+        self.states = {n: np.asarray(episodes[n].states, dtype=np.float64) for n in self.names}
+        self.segments = {n: joint_segments(phases.labels(n)) for n in self.names}
+        self.frame_segment = {n: _frame_index(segs) for n, segs in self.segments.items()}
+        self.by_key = {n: {(s.phases, s.occurrence): s for s in segs} for n, segs in self.segments.items()}
+        self.stats = RejectionStats()
+        m = scene.model
+        self._slices = {}
+        for name in scene.object_names:
+            qp, qv = scene.object_qpos_slice(name), scene.object_qvel_slice(name)
+            idx = np.r_[1 + qp.start : 1 + qp.stop, 1 + m.nq + qv.start : 1 + m.nq + qv.stop]
+            self._slices[name] = idx
+        self._entity_index = {e.name: i for i, e in enumerate(scene.entities)}
+        # Settling is checked once per (source segment, partition, donor), on the segment's first and last
+        # frame with only that partition resampled: a pure function of its key, so caching it changes no
+        # result, whatever the order of draws or the process.
+        self._settle_cache: dict[tuple[str, int, Partition, str], Verdict] = {}
+
+    # ---- alignment -----------------------------------------------------------------------------------
+    def donor_frames(self, source: str, frames: np.ndarray, donor: str) -> np.ndarray | None:
+        """The donor frame at the same progress through the same joint segment, or None if the donor has
+        no such segment."""
+        out = np.empty(len(frames), dtype=np.int64)
+        segs = self.segments[source]
+        for i, t in enumerate(frames):
+            seg = segs[self.frame_segment[source][t]]
+            match = self.by_key[donor].get((seg.phases, seg.occurrence))
+            if match is None:
+                return None
+            progress = (t - seg.start) / max(seg.end - 1 - seg.start, 1)
+            out[i] = match.start + round(progress * (match.end - 1 - match.start))
+        return out
+
+    # ---- drawing -------------------------------------------------------------------------------------
+    def window(self, source: str, frames: Sequence[int], rng: np.random.Generator) -> Counterfactual:
+        """A counterfactual of the given source frames (a frame stack): the partitions independent in every
+        phase the window touches, each from one donor, validated at every frame and settled once."""
+        frames = np.asarray(frames, dtype=np.int64)
+        keys = {self.segments[source][self.frame_segment[source][t]].phases for t in frames}
+        stat_key = self.segments[source][self.frame_segment[source][frames[-1]]].phases
+        cf = Counterfactual(source, frames, self.states[source][frames].copy())
+        self._fill(cf, self.graphs.resampleable(keys), 0, len(frames), rng, stat_key)
+        return cf
+
+    def episode(self, source: str, rng: np.random.Generator) -> Counterfactual:
+        """A whole counterfactual episode, segment by segment (a partition keeps its donor across segments
+        when that donor validates, so it moves continuously wherever the method allows)."""
+        T = len(self.states[source])
+        cf = Counterfactual(source, np.arange(T), self.states[source].copy())
+        previous: dict[Partition, str] = {}
+        for seg in self.segments[source]:
+            parts = self.graphs.resampleable([seg.phases])
+            previous = self._fill(cf, parts, seg.start, seg.end, rng, seg.phases, prefer=previous)
+        return cf
+
+    def _fill(
+        self,
+        cf: Counterfactual,
+        partitions: list[Partition],
+        lo: int,
+        hi: int,
+        rng: np.random.Generator,
+        stat_key: tuple[int, ...],
+        *,
+        prefer: dict[Partition, str] | None = None,
+    ) -> dict[Partition, str]:
+        """Resample `partitions` over rows lo:hi of cf.states, validating against what is already there."""
+        labels = np.full(len(self.scene.entities) + 1, -1, dtype=np.int64)
+        rows = cf.frames[lo:hi]
+        chosen: dict[Partition, str] = {}
+        order = rng.permutation(len(partitions))
+        others = [n for n in self.names if n != cf.source]
+        for k, p in enumerate(partitions[i] for i in order):
+            candidates = list(rng.permutation(others))[: self.max_draws]
+            if prefer and p in prefer and prefer[p] in candidates:
+                candidates.remove(prefer[p])
+                candidates.insert(0, prefer[p])
+            accepted = None
+            for donor in candidates:
+                self.stats.draws[stat_key] += 1
+                dframes = self.donor_frames(cf.source, rows, donor)
+                if dframes is None:
+                    self.stats.rejected[stat_key]["no matching phase"] += 1
+                    continue
+                trial = cf.states[lo:hi].copy()
+                idx = np.concatenate([self._slices[e] for e in sorted(p)])
+                trial[:, idx] = self.states[donor][dframes][:, idx]
+                labels_k = labels.copy()
+                for e in p:
+                    labels_k[self._entity_index[e]] = k
+                verdict = self._validate(cf.source, rows, trial, labels_k, p, donor)
+                if verdict.ok:
+                    accepted = donor
+                    cf.states[lo:hi] = trial
+                    labels = labels_k
+                    break
+                self.stats.rejected[stat_key][verdict.reason] += 1
+            if accepted is None:
+                self.stats.kept[stat_key] += 1
+                cf.kept.append(tuple(sorted(p)))
+                continue
+            self.stats.accepted[stat_key] += 1
+            chosen[p] = accepted
+            cf.assignments.append(
+                Assignment(tuple(sorted(p)), accepted, int(cf.frames[lo]), int(cf.frames[hi - 1]) + 1)
+            )
+        return chosen
+
+    def _validate(
+        self, source: str, rows: np.ndarray, trial: np.ndarray, labels: np.ndarray, p: Partition, donor: str
+    ) -> Verdict:
+        for state in trial:
+            verdict = self.validator.contacts_ok(state, labels)
+            if not verdict.ok:
+                return verdict
+        for seg_index in dict.fromkeys(self.frame_segment[source][rows].tolist()):
+            verdict = self._segment_settles(source, seg_index, p, donor)
+            if not verdict.ok:
+                return verdict
+        return Verdict(True)
+
+    def _segment_settles(self, source: str, seg_index: int, p: Partition, donor: str) -> Verdict:
+        key = (source, seg_index, p, donor)
+        verdict = self._settle_cache.get(key)
+        if verdict is None:
+            seg = self.segments[source][seg_index]
+            ends = np.array(sorted({seg.start, seg.end - 1}))
+            dframes = self.donor_frames(source, ends, donor)
+            idx = np.concatenate([self._slices[e] for e in sorted(p)])
+            verdict = Verdict(True)
+            for t, dt in zip(ends, dframes, strict=True):
+                state = self.states[source][t].copy()
+                state[idx] = self.states[donor][dt][idx]
+                verdict = self.validator.settles(state, sorted(p))
+                if not verdict.ok:
+                    break
+            self._settle_cache[key] = verdict
+        return verdict
+
+
+def _frame_index(segments: list[Segment]) -> np.ndarray:
+    out = np.empty(segments[-1].end, dtype=np.int64)
+    for i, s in enumerate(segments):
+        out[s.start : s.end] = i
+    return out

@@ -1,0 +1,96 @@
+"""Physical validation of counterfactual states in MuJoCo: no interpenetration beyond a tolerance between a
+resampled partition and anything outside it (arms and held objects included), and resampled objects that
+rest stay put over a short settle with the arms held where they are."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ..sim.scene import Scene
+
+PENETRATION = "penetration"
+UNSETTLED = "unsettled"
+
+
+@dataclass(frozen=True)
+class Verdict:
+    ok: bool
+    reason: str = ""  # PENETRATION or UNSETTLED when not ok
+    detail: str = ""
+
+
+VALID = Verdict(True)
+
+
+class CounterfactualValidator:
+    """Checks states of one scene. `labels` (one per scene entity, plus a last -1 for the world) give the
+    partition each entity's state came from: -1 kept from the source, k >= 0 resampled partition k."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        penetration_tol: float = 1e-3,
+        settle_steps: int = 40,
+        settle_tol: float = 3e-3,
+        resting_speed: float = 0.02,
+    ) -> None:
+        self.scene = scene
+        self.penetration_tol = penetration_tol
+        self.settle_steps = settle_steps
+        self.settle_tol = settle_tol
+        self.resting_speed = resting_speed
+        m = scene.model
+        self._scratch = mujoco.MjData(m)
+        # Position actuators on joints hold the arm where it is during a settle.
+        self._held = [
+            (a, int(m.jnt_qposadr[m.actuator_trnid[a, 0]]))
+            for a in range(m.nu)
+            if m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+        ]
+
+    def contacts_ok(self, state: np.ndarray, labels: np.ndarray) -> Verdict:
+        """Set `state` and scan contacts: a resampled partition may not penetrate anything outside it."""
+        scene = self.scene
+        scene.set_state(state)
+        pairs = scene.contact_pairs()
+        if len(pairs) == 0:
+            return VALID
+        e1, e2, depth = pairs[:, 0].astype(int), pairs[:, 1].astype(int), pairs[:, 2]
+        l1, l2 = labels[e1], labels[e2]  # labels[-1] is the world's: -1
+        crossing = (l1 != l2) & ((l1 >= 0) | (l2 >= 0))
+        bad = crossing & (depth > self.penetration_tol)
+        if not bad.any():
+            return VALID
+        i = int(np.flatnonzero(bad)[0])
+        names = [scene.entities[e].name if e >= 0 else "world" for e in (e1[i], e2[i])]
+        return Verdict(False, PENETRATION, f"{names[0]} / {names[1]} {1000 * depth[i]:.1f} mm")
+
+    def settles(self, state: np.ndarray, resampled_objects: Sequence[str]) -> Verdict:
+        """Step `settle_steps` physics steps from `state` with the arms held; each resampled object that was
+        at rest must move less than `settle_tol`."""
+        scene, m, d = self.scene, self.scene.model, self._scratch
+        resting = []
+        for name in resampled_objects:
+            v = state[1 + m.nq + scene.object_qvel_slice(name).start :][:3]
+            if np.linalg.norm(v) < self.resting_speed:
+                resting.append(name)
+        if not resting:
+            return VALID
+        d.time = state[0]
+        d.qpos[:] = state[1 : 1 + m.nq]
+        d.qvel[:] = state[1 + m.nq :]
+        d.qacc_warmstart[:] = 0.0
+        for a, q in self._held:
+            d.ctrl[a] = d.qpos[q]
+        before = {n: d.qpos[scene.object_qpos_slice(n)][:3].copy() for n in resting}
+        mujoco.mj_step(m, d, nstep=self.settle_steps)
+        for name in resting:
+            moved = float(np.linalg.norm(d.qpos[scene.object_qpos_slice(name)][:3] - before[name]))
+            if moved > self.settle_tol:
+                return Verdict(False, UNSETTLED, f"{name} moved {1000 * moved:.1f} mm")
+        return VALID
