@@ -10,7 +10,7 @@ own boundary. The arms' states (and anything that depends on them) are never cha
 from __future__ import annotations
 
 import itertools
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -67,42 +67,34 @@ class Counterfactual:
 class RejectionStats:
     """Donor draws per joint phase: accepted, rejected by reason, and partitions left as in the source."""
 
-    draws: dict[tuple[int, ...], int] = field(default_factory=lambda: defaultdict(int))
-    accepted: dict[tuple[int, ...], int] = field(default_factory=lambda: defaultdict(int))
-    rejected: dict[tuple[int, ...], dict[str, int]] = field(
-        default_factory=lambda: defaultdict(lambda: defaultdict(int))
-    )
-    kept: dict[tuple[int, ...], int] = field(default_factory=lambda: defaultdict(int))
+    draws: Counter = field(default_factory=Counter)  # phases -> n
+    accepted: Counter = field(default_factory=Counter)  # phases -> n
+    rejected: Counter = field(default_factory=Counter)  # (phases, reason) -> n
+    kept: Counter = field(default_factory=Counter)  # phases -> n
 
     def rejection_rate(self, phases: tuple[int, ...]) -> float:
-        n = self.draws.get(phases, 0)
-        return 0.0 if n == 0 else 1.0 - self.accepted.get(phases, 0) / n
+        n = self.draws[phases]
+        return 0.0 if n == 0 else 1.0 - self.accepted[phases] / n
 
     def table(self, arms: Sequence[str]) -> list[dict]:
-        rows = []
-        for key in sorted(self.draws):
-            rows.append(
-                {
-                    "phases": dict(zip(arms, key, strict=True)),
-                    "draws": self.draws[key],
-                    "accepted": self.accepted.get(key, 0),
-                    "rejection_rate": round(self.rejection_rate(key), 4),
-                    "rejected": dict(self.rejected.get(key, {})),
-                    "kept_from_source": self.kept.get(key, 0),
-                }
-            )
-        return rows
+        """One row per joint phase, for reports."""
+        return [
+            {
+                "phases": dict(zip(arms, key, strict=True)),
+                "draws": self.draws[key],
+                "accepted": self.accepted[key],
+                "rejection_rate": round(self.rejection_rate(key), 4),
+                "rejected": {reason: n for (k, reason), n in self.rejected.items() if k == key},
+                "kept_from_source": self.kept[key],
+            }
+            for key in sorted(self.draws)
+        ]
 
     def merge(self, other: RejectionStats) -> None:
-        for key, n in other.draws.items():
-            self.draws[key] += n
-        for key, n in other.accepted.items():
-            self.accepted[key] += n
-        for key, n in other.kept.items():
-            self.kept[key] += n
-        for key, reasons in other.rejected.items():
-            for reason, n in reasons.items():
-                self.rejected[key][reason] += n
+        self.draws.update(other.draws)
+        self.accepted.update(other.accepted)
+        self.rejected.update(other.rejected)
+        self.kept.update(other.kept)
 
 
 class CounterfactualSampler:
@@ -197,16 +189,17 @@ class CounterfactualSampler:
         order = rng.permutation(len(partitions))
         others = [n for n in self.names if n != cf.source]
         for k, p in enumerate(partitions[i] for i in order):
-            candidates = list(rng.permutation(others))[: self.max_draws]
-            if prefer and p in prefer and prefer[p] in candidates:
+            candidates = [others[i] for i in rng.permutation(len(others))]
+            if prefer and p in prefer:  # the donor this partition had in the previous segment goes first
                 candidates.remove(prefer[p])
                 candidates.insert(0, prefer[p])
+            candidates = candidates[: self.max_draws]
             accepted = None
             for donor in candidates:
                 self.stats.draws[stat_key] += 1
                 dframes = self.donor_frames(cf.source, rows, donor)
                 if dframes is None:
-                    self.stats.rejected[stat_key]["no matching phase"] += 1
+                    self.stats.rejected[stat_key, "no matching phase"] += 1
                     continue
                 trial = cf.states[lo:hi].copy()
                 idx = np.concatenate([self._slices[e] for e in sorted(p)])
@@ -220,7 +213,7 @@ class CounterfactualSampler:
                     cf.states[lo:hi] = trial
                     labels = labels_k
                     break
-                self.stats.rejected[stat_key][verdict.reason] += 1
+                self.stats.rejected[stat_key, verdict.reason] += 1
             if accepted is None:
                 self.stats.kept[stat_key] += 1
                 cf.kept.append(tuple(sorted(p)))

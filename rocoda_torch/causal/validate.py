@@ -56,8 +56,7 @@ class CounterfactualValidator:
     def contacts_ok(self, state: np.ndarray, labels: np.ndarray) -> Verdict:
         """Set `state` and scan contacts: a resampled partition may not penetrate anything outside it."""
         scene = self.scene
-        scene.set_state(state)
-        pairs = scene.contact_pairs()
+        pairs = scene.detect_contacts(state)
         if len(pairs) == 0:
             return VALID
         e1, e2, depth = pairs[:, 0].astype(int), pairs[:, 1].astype(int), pairs[:, 2]

@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 
 from ..episodes import ActionSpace, EpisodeMeta
+from ..geometry import pose_matrices
 from .controller import POS_SCALE, ROT_SCALE, ArmController, matrix_from_axis_angle, quat_from_matrix
 from .mjcf import CONTROL_HZ, TIMESTEP
 from .panda import ready_qpos
@@ -165,6 +166,26 @@ class TaskEnv:
             parts.append(np.concatenate((pos, quat_wxyz_to_xyzw(quat))))
         obs["object"] = np.concatenate(parts) if parts else np.zeros(0)
         return obs
+
+    def object_poses_of(self, states: np.ndarray) -> dict[str, np.ndarray]:
+        """(T, 4, 4) pose of every object along flat states, read from their free joints (no simulation)."""
+        states = np.atleast_2d(states)
+        out = {}
+        for name in self.task.objects:
+            qp = self.scene.object_qpos_slice(name)
+            q = states[:, 1 + qp.start : 1 + qp.stop]
+            out[name] = pose_matrices(q[:, :3], q[:, 3:7])
+        return out
+
+    def object_obs_of(self, states: np.ndarray) -> np.ndarray:
+        """The 'object' observation of `observe()` along flat states, without simulating."""
+        states = np.atleast_2d(states)
+        parts = []
+        for name in self.task.objects:
+            qp = self.scene.object_qpos_slice(name)
+            q = states[:, 1 + qp.start : 1 + qp.stop]
+            parts.append(np.concatenate((q[:, :3], quat_wxyz_to_xyzw(q[:, 3:7])), axis=1))
+        return np.concatenate(parts, axis=1) if parts else np.zeros((len(states), 0))
 
     def render(self, camera: str, height: int = 84, width: int = 84) -> np.ndarray:
         return self.scene.render(camera, height, width)

@@ -81,10 +81,11 @@ def collect_expert_demos(
     image_size: int = 84,
     max_attempts: int | None = None,
     progress: Callable[[int], None] | None = None,
+    task_config: dict | None = None,
 ) -> tuple[EpisodeSet, int]:
     """`num_demos` successful expert demos (failed attempts are skipped); returns them and the attempt
     count. Demo i is attempt index i of `seed`, so the result does not depend on how it was parallelised."""
-    env = TaskEnv(make_task(task_name))
+    env = TaskEnv(make_task(task_name, **(task_config or {})))
     cams = env.task.cameras if cameras is None else tuple(cameras)
     max_attempts = max_attempts or 3 * num_demos + 10
     episodes: list[Episode] = []

@@ -128,6 +128,16 @@ class Scene:
     def forward(self) -> None:
         mujoco.mj_forward(self.model, self.data)
 
+    def detect_contacts(self, state: np.ndarray) -> np.ndarray:
+        """Contacts at `state` as `contact_pairs()` gives them, computing only what collision detection
+        needs (kinematics and collision, not dynamics): the fast path for validating many states. Leaves
+        the data's dynamics stale: call `set_state` before stepping or reading velocities."""
+        m, d = self.model, self.data
+        d.qpos[:] = state[1 : 1 + m.nq]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        return self.contact_pairs()
+
     # ---- poses ---------------------------------------------------------------------------------------
     def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(position, quaternion wxyz) of an object, read from its free joint."""

@@ -1,0 +1,63 @@
+"""A counterfactual as an `Episode`: source actions and arm annotations, the new states, and the object
+poses and low-dimensional observations recomputed from them (camera frames are rendered later)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..episodes import DatagenInfo, Episode, Provenance
+from ..sim.env import TaskEnv
+from .phases import PhaseTable
+from .resample import Counterfactual
+
+
+def counterfactual_episode(
+    source: Episode,
+    cf: Counterfactual,
+    env: TaskEnv,
+    phases: PhaseTable,
+    *,
+    name: str,
+    augmentation: str,
+    params: dict,
+    seed: int,
+) -> Episode:
+    states = cf.states
+    # Only object entries differ from the source (the arms are bit-identical), so the arm observations are
+    # the source's and the object ones are recomputed from the new states.
+    obs = {k: np.asarray(v) for k, v in source.obs.items() if np.ndim(v) < 3 and k != "object"}
+    obs["object"] = env.object_obs_of(states)
+    objects = env.object_poses_of(states)
+    dg = source.datagen
+    datagen = DatagenInfo(
+        eef_pose=None if dg is None else dg.eef_pose,
+        target_pose=None if dg is None else dg.target_pose,
+        object_poses=objects,
+        gripper_action=None if dg is None else dg.gripper_action,
+        subtask_term_signals={} if dg is None else dict(dg.subtask_term_signals),
+    )
+    record = {
+        **params,
+        "assignments": [dataclasses.asdict(a) for a in cf.assignments],
+        "kept_from_source": [list(p) for p in cf.kept],
+    }
+    return Episode(
+        name=name,
+        states=states,
+        actions=source.actions,
+        rewards=source.rewards,
+        dones=source.dones,
+        obs=obs,
+        datagen=datagen,
+        phases={arm: phases.phases[source.name][arm].labels() for arm in phases.arms},
+        attrs={k: v for k, v in source.attrs.items() if k == "model_file"},
+        provenance=Provenance(
+            source_file=source.provenance.source_file,
+            source_demo=source.name,
+            augmentation=augmentation,
+            params=record,
+            seed=seed,
+        ),
+    )

@@ -1,0 +1,250 @@
+"""`CausalResample`: RoCoDA's counterfactual augmentation as a transform.
+
+The partitions of the state that the acting arm does not depend on in the current causal phase are taken
+from other demonstrations in the same phase; every counterfactual is validated in MuJoCo. Two modes:
+
+- `mode="episode"` (stage "episode"): `generate` turns each source episode into `num_per_episode` validated
+  counterfactual episodes (draw j of source i seeded by `(seed, i, j)`, so the result is the same for any
+  number of worker processes), for the Dataset to cache.
+- `mode="online"` (stage "online"): `sample` draws a fresh validated counterfactual of a window of frames
+  for every `(seed, epoch, index)`, for the Dataset to render.
+
+`prepare(episodes)` binds the transform to a dataset: it segments phases, builds (or checks) the causal
+graphs and raises on a bad spec, before anything is drawn.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import Any
+
+import numpy as np
+
+from ..causal.graphs import CausalGraphs, infer_graphs, stateful_entities
+from ..causal.output import counterfactual_episode
+from ..causal.phases import PhaseTable, segment
+from ..causal.resample import CounterfactualSampler, RejectionStats
+from ..causal.validate import CounterfactualValidator
+from ..episodes import Episode, EpisodeSet
+from ..sim.env import TaskEnv
+from ..sim.tasks import task_from_env_args
+
+STREAM = 0xCA05  # random stream id of this transform, so its draws never coincide with another's
+
+
+class CausalResample:
+    def __init__(
+        self,
+        spec: Mapping[str, Any] | CausalGraphs | None = None,
+        *,
+        mode: str = "episode",
+        num_per_episode: int = 4,
+        phases: str = "gripper",
+        debounce_steps: int = 3,
+        phase_signals: Mapping[str, Sequence[str]] | None = None,
+        penetration_tol: float = 1e-3,
+        settle_steps: int = 40,
+        settle_tol: float = 3e-3,
+        max_draws: int = 8,
+    ) -> None:
+        if mode not in ("episode", "online"):
+            raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
+        if num_per_episode < 1:
+            raise ValueError(f"num_per_episode must be >= 1, got {num_per_episode}")
+        self.spec = spec
+        self.mode = mode
+        self.num_per_episode = num_per_episode
+        self.phases = phases
+        self.debounce_steps = debounce_steps
+        self.phase_signals = dict(phase_signals or {})
+        self.penetration_tol = penetration_tol
+        self.settle_steps = settle_steps
+        self.settle_tol = settle_tol
+        self.max_draws = max_draws
+        self._bound: _Bound | None = None
+
+    @property
+    def stage(self) -> str:
+        return "episode" if self.mode == "episode" else "online"
+
+    def config(self) -> dict[str, Any]:
+        """Everything that changes the output (for cache keys and provenance)."""
+        spec = self.spec.to_spec() if isinstance(self.spec, CausalGraphs) else self.spec
+        return {
+            "transform": "CausalResample",
+            "spec": spec,
+            "mode": self.mode,
+            "num_per_episode": self.num_per_episode,
+            "phases": self.phases,
+            "debounce_steps": self.debounce_steps,
+            "phase_signals": self.phase_signals,
+            "penetration_tol": self.penetration_tol,
+            "settle_steps": self.settle_steps,
+            "settle_tol": self.settle_tol,
+            "max_draws": self.max_draws,
+        }
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The bound simulator stays in its process; a copy sent to a worker binds itself there.
+        return {**self.__dict__, "_bound": None}
+
+    def __repr__(self) -> str:
+        spec = "inferred" if self.spec is None else "declared"
+        return f"CausalResample(mode={self.mode!r}, spec={spec}, num_per_episode={self.num_per_episode})"
+
+    # ---- binding -------------------------------------------------------------------------------------
+    def prepare(self, episodes: EpisodeSet, env: TaskEnv | None = None) -> CausalResample:
+        """Bind to a dataset: phases, graphs and the sampler. Raises on a spec that does not fit the data."""
+        self._bound = _Bound(self, _light(episodes), env)
+        return self
+
+    @property
+    def bound(self) -> _Bound:
+        if self._bound is None:
+            raise RuntimeError("CausalResample is not bound to a dataset: call prepare(episodes) first")
+        return self._bound
+
+    @property
+    def graphs(self) -> CausalGraphs:
+        return self.bound.graphs
+
+    @property
+    def phase_table(self) -> PhaseTable:
+        return self.bound.phases
+
+    @property
+    def stats(self) -> RejectionStats:
+        return self.bound.sampler.stats
+
+    # ---- episode mode --------------------------------------------------------------------------------
+    def generate(
+        self,
+        episodes: EpisodeSet,
+        *,
+        seed: int = 0,
+        num_workers: int = 0,
+        progress: Callable[[int], None] | None = None,
+    ) -> tuple[EpisodeSet, RejectionStats]:
+        """`num_per_episode` validated counterfactual episodes per comparable source episode."""
+        if self._bound is None:
+            self.prepare(episodes)
+        bound = self.bound
+        jobs = [
+            (i, j)
+            for i, name in enumerate(episodes.names)
+            if name in bound.phases.comparable
+            for j in range(self.num_per_episode)
+        ]
+        stats = RejectionStats()
+        results: list[Episode] = []
+        if num_workers and num_workers > 1:
+            ctx = get_context("spawn")
+            with ProcessPoolExecutor(
+                num_workers, mp_context=ctx, initializer=_init_worker, initargs=(self, _light(episodes))
+            ) as pool:
+                for ep, st in pool.map(_work, [(seed, i, j) for i, j in jobs], chunksize=1):
+                    results.append(ep)
+                    stats.merge(st)
+                    if progress:
+                        progress(1)
+        else:
+            for i, j in jobs:
+                ep, st = bound.draw_episode(seed, i, j)
+                results.append(ep)
+                stats.merge(st)
+                if progress:
+                    progress(1)
+        return EpisodeSet(results, episodes.meta), stats
+
+    def __call__(self, episodes: EpisodeSet) -> EpisodeSet:
+        return self.generate(episodes)[0]
+
+    # ---- online mode ---------------------------------------------------------------------------------
+    def sample(self, source: str, frames: Sequence[int], *, seed: int, epoch: int, index: int) -> np.ndarray:
+        """Counterfactual states (len(frames), S) of frames of one source episode, for item `index` of
+        epoch `epoch`: the same arguments give the same states in any process."""
+        rng = np.random.default_rng([seed, epoch, index, STREAM])
+        return self.bound.sampler.window(source, frames, rng).states
+
+
+class _Bound:
+    """A CausalResample bound to one dataset and one simulator scene (one per process)."""
+
+    def __init__(self, transform: CausalResample, episodes: EpisodeSet, env: TaskEnv | None) -> None:
+        self.transform = transform
+        self.episodes = episodes
+        self.env = env or TaskEnv(task_from_env_args(episodes.meta.env_args))
+        t = transform
+        self.phases = segment(
+            episodes, source=t.phases, min_steps=t.debounce_steps, signals=t.phase_signals or None
+        )
+        if isinstance(t.spec, CausalGraphs):
+            self.graphs = t.spec
+        elif t.spec is None:
+            self.graphs = infer_graphs(episodes, self.phases, self.env.scene)
+        else:
+            self._check_phases_have_data()
+            self.graphs = CausalGraphs.declared(
+                t.spec, stateful_entities(episodes.meta), self.phases.arms, self.phases.counts
+            )
+        validator = CounterfactualValidator(
+            self.env.scene,
+            penetration_tol=t.penetration_tol,
+            settle_steps=t.settle_steps,
+            settle_tol=t.settle_tol,
+        )
+        self.sampler = CounterfactualSampler(
+            episodes, self.phases, self.graphs, self.env.scene, validator, max_draws=t.max_draws
+        )
+
+    def _check_phases_have_data(self) -> None:
+        for arm, n in self.phases.counts.items():
+            if n == 0:
+                raise ValueError(f"{self.episodes.path or 'episodes'}: arm {arm!r} has no phases with data")
+
+    def draw_episode(self, seed: int, i: int, j: int) -> tuple[Episode, RejectionStats]:
+        source = self.episodes[i]
+        before = self.sampler.stats
+        self.sampler.stats = RejectionStats()
+        rng = np.random.default_rng([seed, i, j, STREAM])
+        cf = self.sampler.episode(source.name, rng)
+        stats, self.sampler.stats = self.sampler.stats, before
+        before.merge(stats)
+        ep = counterfactual_episode(
+            source,
+            cf,
+            self.env,
+            self.phases,
+            name=f"{source.name}_cf{j}",
+            augmentation="CausalResample",
+            params={"draw": j, "source_index": i},
+            seed=seed,
+        )
+        return ep, stats
+
+
+def _light(episodes: EpisodeSet) -> EpisodeSet:
+    """The episodes without camera frames: all the resampler needs, cheap to send to worker processes."""
+    light = [
+        dataclasses.replace(e, obs={k: v for k, v in e.obs.items() if np.ndim(v) < 3}, next_obs={})
+        for e in episodes
+    ]
+    return EpisodeSet(light, episodes.meta, path=episodes.path)
+
+
+_worker: _Bound | None = None
+
+
+def _init_worker(transform: CausalResample, episodes: EpisodeSet) -> None:
+    global _worker
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    _worker = _Bound(transform, episodes, None)
+
+
+def _work(args: tuple[int, int, int]) -> tuple[Episode, RejectionStats]:
+    assert _worker is not None
+    return _worker.draw_episode(*args)

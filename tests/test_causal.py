@@ -1,0 +1,253 @@
+"""CausalResample on the built-in tasks: phases, graphs, partitions, validation, coherence, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rocoda_torch.causal.phases import debounce, gripper_phases, segment
+from rocoda_torch.causal.validate import CounterfactualValidator
+from rocoda_torch.sim.env import TaskEnv
+from rocoda_torch.sim.record import collect_expert_demos
+from rocoda_torch.sim.tasks import task_from_env_args
+from rocoda_torch.transforms import CausalResample
+
+P = frozenset
+
+
+@pytest.fixture(scope="module")
+def stack():
+    demos, _ = collect_expert_demos("stack_three", 8, seed=1, cameras=())
+    return demos
+
+
+@pytest.fixture(scope="module")
+def stack_cr(stack):
+    return CausalResample(num_per_episode=2).prepare(stack)
+
+
+@pytest.fixture(scope="module")
+def stack_cf(stack, stack_cr):
+    return stack_cr.generate(stack, seed=5)
+
+
+# ---- phases ------------------------------------------------------------------------------------------
+def test_debounce_ignores_gripper_jitter():
+    closed = np.array([0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0], dtype=bool)
+    smooth = debounce(closed, 3)
+    assert smooth.tolist() == [0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0]
+    assert gripper_phases(closed, 3).bounds == (0, 7, 15, 19)
+
+
+def test_phases_per_arm_and_mismatched_demos_are_reported(stack):
+    table = segment(stack)
+    assert table.counts == {"robot0": 5} and table.comparable == stack.names
+    # A demo whose gripper closes once more is left out, and the report says why.
+    odd = stack[0]
+    odd.datagen.gripper_action = odd.datagen.gripper_action.copy()
+    saved = odd.datagen.gripper_action.copy()
+    try:
+        odd.datagen.gripper_action[5:11] = 1.0  # a grasp of nothing while approaching: two more phases
+        table = segment(stack)
+        assert odd.name in table.excluded and odd.name not in table.comparable
+        assert "robot0=7" in table.excluded[odd.name] and "robot0=5" in table.excluded[odd.name]
+    finally:
+        odd.datagen.gripper_action = saved
+
+
+# ---- graphs and partitions ---------------------------------------------------------------------------
+def test_stack_three_partitions_match_expectation(stack_cr):
+    g = stack_cr.graphs
+    assert g.partitions((0,)) == [P({"robot0", "cube_green"}), P({"cube_red"}), P({"cube_blue"})]
+    expected_resampled = {
+        0: {P({"cube_red"}), P({"cube_blue"})},  # approaching green: red and blue do not matter
+        1: {P({"cube_blue"})},  # carrying green to red
+        2: {P({"cube_red", "cube_green"})},  # approaching blue: the finished pair moves as one
+        3: set(),  # carrying blue onto the pair: everything matters
+        4: {P({"cube_red", "cube_green", "cube_blue"})},  # retreating from the tower
+    }
+    for k, parts in expected_resampled.items():
+        assert set(g.resampleable([(k,)])) == parts, k
+
+
+def test_window_across_a_boundary_only_resamples_what_is_independent_on_both_sides(stack_cr):
+    assert stack_cr.graphs.resampleable([(0,), (1,)]) == [P({"cube_blue"})]
+
+
+def test_pick_place_partitions_with_distractors():
+    demos, _ = collect_expert_demos("pick_place", 5, seed=2, cameras=(), task_config={"num_distractors": 3})
+    g = CausalResample().prepare(demos).graphs
+    distractors = {"ketchup", "milk", "butter", "cream_cheese", "alphabet_soup"}
+    for k in (0, 1):
+        assert set(g.resampleable([(k,)])) == {P({d}) for d in distractors}
+        assert P({"robot0", "tomato_sauce"}) in g.partitions((k,))
+    # After the release the sauce lies in the basket, independent of the retreating arm.
+    assert set(g.resampleable([(2,)])) == {P({d}) for d in distractors} | {P({"tomato_sauce"})}
+
+
+def test_transport_joint_graph_of_two_arms():
+    demos, _ = collect_expert_demos("transport", 5, seed=3, cameras=())
+    cr = CausalResample().prepare(demos)
+    g = cr.graphs
+    assert cr.phase_table.counts == {"robot0": 3, "robot1": 5}
+    # Before the handover each arm has its own object: two partitions, both with an arm, nothing to resample.
+    assert set(g.partitions((0, 0))) == {P({"robot0", "hammer"}), P({"robot1", "cube"})}
+    assert g.resampleable([(0, 0)]) == []
+    # The handover joins both arms and the hammer; the cube, already in its bin, is free.
+    assert P({"robot0", "robot1", "hammer"}) in g.partitions((1, 2))
+    assert g.resampleable([(1, 2)]) == [P({"cube"})]
+    # A = (A1 or A2) or (A1 or A2)^T is symmetric and holds each arm's own graph.
+    A = g.joint((1, 2))
+    assert np.array_equal(A, A.T)
+    assert np.all(A >= g.adjacency["robot0"][1]) and np.all(A >= g.adjacency["robot1"][2])
+
+
+def test_declared_spec_round_trips_and_bad_specs_fail_at_construction(stack, stack_cr):
+    spec = stack_cr.graphs.to_spec()
+    declared = CausalResample(spec).prepare(stack).graphs
+    for k in range(5):
+        assert declared.partitions((k,)) == stack_cr.graphs.partitions((k,))
+    bad_entity = {"robot0": [[["robot0", "cube_purple"]]] * 5}
+    with pytest.raises(ValueError, match=r"robot0 phase 0: unknown entities \['cube_purple'\]"):
+        CausalResample(bad_entity).prepare(stack)
+    no_arm = {"robot0": [[["cube_red", "cube_green"]]] + [[["robot0"]]] * 4}
+    with pytest.raises(ValueError, match="robot0 phase 0: no group holds the arm 'robot0'"):
+        CausalResample(no_arm).prepare(stack)
+    with pytest.raises(ValueError, match="3 phases given, the data has 5"):
+        CausalResample({"robot0": [[["robot0"]]] * 3}).prepare(stack)
+    with pytest.raises(ValueError, match=r"unknown phases \[7\]"):
+        CausalResample({"robot0": {**{k: [["robot0"]] for k in range(5)}, 7: [["robot0"]]}}).prepare(stack)
+    with pytest.raises(ValueError, match="unknown arms"):
+        CausalResample({"robot0": [[["robot0"]]] * 5, "robot9": []}).prepare(stack)
+
+
+# ---- counterfactuals -------------------------------------------------------------------------------------
+def _arm_columns(env: TaskEnv) -> np.ndarray:
+    m = env.model
+    cols = []
+    for ctrl in env.controllers.values():
+        q = np.r_[ctrl.qpos_idx, ctrl.finger_qpos_idx]
+        cols += (1 + q).tolist()
+        cols += (
+            1 + m.nq + np.r_[ctrl.dof_idx, [m.jnt_dofadr[j] for j in _finger_joints(env, ctrl)]]
+        ).tolist()
+    return np.array(cols)
+
+
+def _finger_joints(env, ctrl):
+    m = env.model
+    return [j for j in range(m.njnt) if m.jnt_qposadr[j] in set(ctrl.finger_qpos_idx.tolist())]
+
+
+def test_every_counterfactual_validates_and_keeps_the_arm_bit_identical(stack, stack_cf):
+    out, stats = stack_cf
+    assert len(out) == 2 * len(stack)
+    env = TaskEnv(task_from_env_args(stack.meta.env_args))
+    validator = CounterfactualValidator(env.scene)
+    index = {e.name: i for i, e in enumerate(env.scene.entities)}
+    arm_cols = _arm_columns(env)
+    changed = 0
+    for ep in out:
+        src = stack[ep.provenance.source_demo]
+        assert np.array_equal(ep.states[:, arm_cols], src.states[:, arm_cols])
+        assert np.array_equal(ep.actions, src.actions)
+        for k, a in enumerate(ep.provenance.params["assignments"]):
+            labels = np.full(len(env.scene.entities) + 1, -1)
+            for e in a["partition"]:
+                labels[index[e]] = k
+            for t in range(a["start"], a["end"]):
+                assert validator.contacts_ok(ep.states[t], labels).ok
+        changed += not np.array_equal(ep.states, src.states)
+    assert changed == len(out)  # every counterfactual differs from its source
+    rows = stats.table(("robot0",))
+    assert {r["phases"]["robot0"] for r in rows} == {0, 1, 2, 4}
+    assert all(0.0 <= r["rejection_rate"] < 1.0 for r in rows)
+
+
+def test_resampled_objects_do_not_jump_inside_a_phase(stack, stack_cf):
+    out, _ = stack_cf
+    for ep in out:
+        src = stack[ep.provenance.source_demo]
+        for a in ep.provenance.params["assignments"]:
+            donor = stack[a["donor"]]
+            for name in a["partition"]:
+                path = ep.datagen.object_poses[name][a["start"] : a["end"], :3, 3]
+                step = np.linalg.norm(np.diff(path, axis=0), axis=1).max(initial=0.0)
+                donor_step = np.linalg.norm(
+                    np.diff(donor.datagen.object_poses[name][:, :3, 3], axis=0), axis=1
+                )
+                assert step <= donor_step.max() + 1e-9, (ep.name, name)
+                assert step < 0.03
+        assert ep.provenance.source_demo == src.name
+
+
+SUBTASK_OF_PHASE = {0: "grasp_green", 1: "stack_green", 2: "grasp_blue"}
+
+
+def _subtask_kept(env, source, states, k, table) -> bool:
+    """Replay the source's actions of phase k (and the few steps its signal needs) from a counterfactual
+    state at the phase's start; the phase's subtask must still be achieved."""
+    s, _ = table.phases[source.name]["robot0"].span(k)
+    signal = SUBTASK_OF_PHASE[k]
+    on = np.flatnonzero(source.datagen.subtask_term_signals[signal][s:]) + s
+    end = int(on[0]) + 3
+    env.set_state(states[s])
+    for a in source.actions[s:end]:
+        env.step(a)
+    return env.signals()[signal]
+
+
+def test_bad_spec_breaks_the_subtask_and_the_right_one_keeps_it(stack, stack_cr):
+    env = TaskEnv(task_from_env_args(stack.meta.env_args))
+    table = stack_cr.phase_table
+    # The source itself, replayed, achieves every subtask (deterministic physics).
+    for src in stack:
+        assert all(_subtask_kept(env, src, src.states, k, table) for k in SUBTASK_OF_PHASE)
+    good, _ = stack_cr.generate(stack, seed=11)
+    kept = [
+        _subtask_kept(env, stack[ep.provenance.source_demo], ep.states, k, table)
+        for ep in good
+        for k in (0, 1, 2)
+    ]
+    assert np.mean(kept) >= 0.9
+    # Declaring the grasp target green independent while the arm reaches for it is caught by re-execution.
+    spec = stack_cr.graphs.to_spec()
+    spec["robot0"][0] = [["robot0"], ["cube_green"]]
+    bad = CausalResample(spec, num_per_episode=2).prepare(stack)
+    cf, _ = bad.generate(stack, seed=11)
+    moved = [
+        ep
+        for ep in cf
+        if any("cube_green" in a["partition"] for a in ep.provenance.params["assignments"] if a["start"] == 0)
+    ]
+    assert len(moved) >= len(cf) // 2
+    broken = [not _subtask_kept(env, stack[ep.provenance.source_demo], ep.states, 0, table) for ep in moved]
+    assert np.mean(broken) >= 0.9
+
+
+def test_same_seed_same_counterfactuals_in_any_number_of_processes(stack, stack_cr, stack_cf):
+    serial, _ = stack_cf
+    parallel, _ = stack_cr.generate(stack, seed=5, num_workers=2)
+    assert [e.name for e in serial] == [e.name for e in parallel]
+    for a, b in zip(serial, parallel, strict=True):
+        assert np.array_equal(a.states, b.states)
+        assert a.provenance.params == b.provenance.params
+    other, _ = stack_cr.generate(stack, seed=6)
+    assert any(not np.array_equal(a.states, b.states) for a, b in zip(serial, other, strict=True))
+
+
+def test_online_windows_are_seeded_validated_and_coherent(stack):
+    a = CausalResample(mode="online").prepare(stack)
+    b = CausalResample(mode="online").prepare(stack)  # a separate binding, as in another worker
+    assert a.stage == "online"
+    frames = [20, 21, 22, 23]
+    w1 = a.sample("demo_2", frames, seed=0, epoch=1, index=9)
+    w2 = b.sample("demo_2", frames, seed=0, epoch=1, index=9)
+    assert np.array_equal(w1, w2)
+    draws = [a.sample("demo_2", frames, seed=0, epoch=e, index=9) for e in range(6)]
+    assert any(not np.array_equal(draws[0], d) for d in draws[1:])
+    env = TaskEnv(task_from_env_args(stack.meta.env_args))
+    red = env.scene.object_qpos_slice("cube_red")
+    for w in draws:
+        path = w[:, 1 + red.start : 1 + red.start + 3]
+        assert np.linalg.norm(np.diff(path, axis=0), axis=1).max() < 0.01  # red rests: no jumps in the stack
