@@ -1,6 +1,7 @@
-"""Physical validation of counterfactual states in MuJoCo: no interpenetration beyond a tolerance between a
-resampled partition and anything outside it (arms and held objects included), and resampled objects that
-rest stay put over a short settle with the arms held where they are."""
+"""Physical validation of counterfactual states in MuJoCo: a resampled partition touches no arm or object
+outside it (a touch would be a causal interaction the partition does not have), sinks no deeper than a
+tolerance into fixtures (the table it rests on), and its resting objects stay put over a short settle with
+the arms held where they are."""
 
 from __future__ import annotations
 
@@ -12,14 +13,15 @@ import numpy as np
 
 from ..sim.scene import Scene
 
-PENETRATION = "penetration"
+CONTACT = "contact"  # touches an arm or object outside its partition
+PENETRATION = "penetration"  # sinks into a fixture
 UNSETTLED = "unsettled"
 
 
 @dataclass(frozen=True)
 class Verdict:
     ok: bool
-    reason: str = ""  # PENETRATION or UNSETTLED when not ok
+    reason: str = ""  # CONTACT, PENETRATION or UNSETTLED when not ok
     detail: str = ""
 
 
@@ -47,6 +49,8 @@ class CounterfactualValidator:
         m = scene.model
         self._scratch = mujoco.MjData(m)
         # Position actuators on joints hold the arm where it is during a settle.
+        # Entities with a state (arms, objects); fixtures and the world (the last entry) have none.
+        self._stateful = np.array([e.kind != "fixture" for e in scene.entities] + [False])
         self._held = [
             (a, int(m.jnt_qposadr[m.actuator_trnid[a, 0]]))
             for a in range(m.nu)
@@ -54,7 +58,8 @@ class CounterfactualValidator:
         ]
 
     def contacts_ok(self, state: np.ndarray, labels: np.ndarray) -> Verdict:
-        """Set `state` and scan contacts: a resampled partition may not penetrate anything outside it."""
+        """Scan the contacts at `state`: between a resampled partition and an arm or object outside it, any
+        contact is rejected; with a fixture or the world, penetration beyond `penetration_tol` is."""
         scene = self.scene
         pairs = scene.detect_contacts(state)
         if len(pairs) == 0:
@@ -62,12 +67,14 @@ class CounterfactualValidator:
         e1, e2, depth = pairs[:, 0].astype(int), pairs[:, 1].astype(int), pairs[:, 2]
         l1, l2 = labels[e1], labels[e2]  # labels[-1] is the world's: -1
         crossing = (l1 != l2) & ((l1 >= 0) | (l2 >= 0))
-        bad = crossing & (depth > self.penetration_tol)
+        both_stateful = self._stateful[e1] & self._stateful[e2]
+        bad = crossing & (both_stateful | (depth > self.penetration_tol))
         if not bad.any():
             return VALID
         i = int(np.flatnonzero(bad)[0])
         names = [scene.entities[e].name if e >= 0 else "world" for e in (e1[i], e2[i])]
-        return Verdict(False, PENETRATION, f"{names[0]} / {names[1]} {1000 * depth[i]:.1f} mm")
+        reason = CONTACT if both_stateful[i] else PENETRATION
+        return Verdict(False, reason, f"{names[0]} / {names[1]} {1000 * depth[i]:.1f} mm")
 
     def settles(self, state: np.ndarray, resampled_objects: Sequence[str]) -> Verdict:
         """Step `settle_steps` physics steps from `state` with the arms held; each resampled object that was

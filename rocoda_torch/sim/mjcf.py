@@ -76,7 +76,7 @@ def world_xml(
     return f"""<mujoco model="{model_name}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"/>
-  <visual><quality shadowsize="1024"/><global offwidth="640" offheight="480"/></visual>
+  <visual><quality shadowsize="1024"/><global offwidth="1280" offheight="1280"/></visual>
   <default>
     {arm_defaults_xml()}
     <default class="rocoda_object"><geom contype="1" conaffinity="1" group="2" condim="4"
