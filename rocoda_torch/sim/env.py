@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from ..episodes import ActionSpace, EpisodeMeta
-from ..geometry import pose_matrices
+from ..geometry import matrix_to_quat, pose_matrices
 from .controller import POS_SCALE, ROT_SCALE, ArmController, matrix_from_axis_angle, quat_from_matrix
 from .mjcf import CONTROL_HZ, TIMESTEP
 from .panda import ready_qpos
@@ -186,6 +186,25 @@ class TaskEnv:
             q = states[:, 1 + qp.start : 1 + qp.stop]
             parts.append(np.concatenate((q[:, :3], quat_wxyz_to_xyzw(q[:, 3:7])), axis=1))
         return np.concatenate(parts, axis=1) if parts else np.zeros((len(states), 0))
+
+    def observations_of(self, states: np.ndarray, eef_poses: np.ndarray) -> dict[str, np.ndarray]:
+        """`observe()` along recorded flat states and (T, n_arms, 4, 4) end-effector poses, without
+        simulating (the same keys and values as stepping through the states would give)."""
+        states = np.atleast_2d(states)
+        nq = self.model.nq
+        obs: dict[str, np.ndarray] = {}
+        for i, (arm, ctrl) in enumerate(self.controllers.items()):
+            q = states[:, 1 + ctrl.qpos_idx]
+            obs[f"{arm}_joint_pos"] = q
+            obs[f"{arm}_joint_pos_cos"] = np.cos(q)
+            obs[f"{arm}_joint_pos_sin"] = np.sin(q)
+            obs[f"{arm}_joint_vel"] = states[:, 1 + nq + ctrl.dof_idx]
+            obs[f"{arm}_eef_pos"] = eef_poses[:, i, :3, 3].copy()
+            obs[f"{arm}_eef_quat"] = quat_wxyz_to_xyzw(matrix_to_quat(eef_poses[:, i, :3, :3]))
+            fingers = states[:, 1 + ctrl.finger_qpos_idx]
+            obs[f"{arm}_gripper_qpos"] = np.stack((fingers[:, 0], -fingers[:, 1]), axis=1)
+        obs["object"] = self.object_obs_of(states)
+        return obs
 
     def render(self, camera: str, height: int = 84, width: int = 84) -> np.ndarray:
         return self.scene.render(camera, height, width)

@@ -42,6 +42,10 @@ EYE_POS = (0.065, 0.0, 0.06)  # wrist camera, in the hand frame: beside the palm
 KP = (4800.0, 4800.0, 4000.0, 4000.0, 2000.0, 1600.0, 1200.0)
 KV = (192.0, 192.0, 160.0, 160.0, 80.0, 64.0, 48.0)
 LINK_RADIUS = (0.06, 0.06, 0.055, 0.055, 0.05, 0.045, 0.04)
+# Finger servo: a closed finger pushes with about GRIP_KP * opening, up to GRIP_FORCE newtons (the real
+# hand holds 70 N in all); a soft grip lets a long object pivot out of an off-centre grasp.
+GRIP_KP = 3000.0
+GRIP_FORCE = 35.0
 LINK_MASS = (4.0, 3.5, 3.0, 2.5, 2.0, 1.5, 0.8)
 
 
@@ -186,8 +190,8 @@ def arm_actuator_xml(prefix: str) -> str:
         )
     for joint, act in zip(names.fingers, names.gripper_actuators, strict=True):
         parts.append(
-            f'<position name="{act}" joint="{joint}" kp="800" kv="20" ctrlrange="0 {FINGER_TRAVEL}" '
-            f'forcerange="-25 25"/>'
+            f'<position name="{act}" joint="{joint}" kp="{GRIP_KP}" kv="20" ctrlrange="0 {FINGER_TRAVEL}" '
+            f'forcerange="-{GRIP_FORCE} {GRIP_FORCE}"/>'
         )
     return "".join(parts)
 

@@ -37,11 +37,14 @@ class Placement:
 @dataclass(frozen=True)
 class Subtask:
     """One step of an arm's part of the task: it ends when `signal` first turns on (the last may have no
-    signal and end with the demo); `target` is the object whose frame the motion is relative to."""
+    signal and end with the demo); `target` is the object whose frame the motion is relative to. Subtasks
+    of different arms with the same `sync` label are one coordinated subtask (a handover): they start
+    together and move with one transform."""
 
     arm: str
     signal: str | None
     target: str | None
+    sync: str | None = None
 
 
 class Task(ABC):
@@ -52,6 +55,10 @@ class Task(ABC):
     cameras: tuple[str, ...] = ()
     horizon: int = 400
     colour_is_causal: bool = False
+    # Rotational symmetry of objects about their own z axis: n-fold (a cube: 4), 0 for any angle (a
+    # cylinder); objects not named have none. Retargeting moves a path with the least rotation that maps
+    # the source object onto the new one.
+    symmetries: dict[str, int | str] = {}
     subtasks: tuple[Subtask, ...] = ()
 
     @abstractmethod

@@ -125,12 +125,14 @@ class Transport(Task):
     fixtures = ("table", "bin_front", "target_bin")
     cameras = ("agentview", "robot0_eye_in_hand", "robot1_eye_in_hand")
     horizon = 350
+    symmetries = {"cube": "cube"}
     subtasks = (
         Subtask(GIVER, "grasp_hammer", "hammer"),
-        Subtask(GIVER, None, "hammer"),
+        # The giver carries the hammer to a meeting point in the world, so its part is not moved with it.
+        Subtask(GIVER, None, None, sync="handover"),
         Subtask(TAKER, "grasp_cube", "cube"),
         Subtask(TAKER, "place_cube", "bin_front"),
-        Subtask(TAKER, "grasp_hammer_r1", "hammer"),
+        Subtask(TAKER, "grasp_hammer_r1", "hammer", sync="handover"),
         Subtask(TAKER, None, "target_bin"),
     )
 

@@ -1,0 +1,184 @@
+"""`SE3Retarget`: SE(3)-equivariant generation of new demonstrations (MimicGen's method) as an
+episode-stage transform, validated by execution in MuJoCo.
+
+Trial t of a run with seed s draws its scene, source segments, boundary offsets and action noise from
+`(s, t)`, so the generated demos do not depend on the number of worker processes.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from typing import Any
+
+from ..episodes import EpisodeSet
+from ..retarget.generate import RetargetConfig, Retargeter, Trial
+from ..retarget.sources import load_sources
+from ..sim.env import TaskEnv
+from ..sim.tasks import task_from_env_args
+from ..sim.tasks.base import Subtask
+
+
+@dataclass
+class GenerationReport:
+    attempts: int
+    successes: int
+    causes: dict[str, int]  # failure cause -> count ("success" counts the successes)
+    action_kind: str
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.attempts if self.attempts else 0.0
+
+
+class SE3Retarget:
+    stage = "episode"
+
+    def __init__(
+        self,
+        num_demos: int = 100,
+        *,
+        mode: str = "successes",
+        action_kind: str | None = None,
+        subtasks: tuple[Subtask, ...] | None = None,
+        max_attempts: int | None = None,
+        **config: Any,
+    ) -> None:
+        """`num_demos` successful demos (mode 'successes', MimicGen's guarantee mode) or `num_demos`
+        attempts keeping the successes (mode 'attempts'). `action_kind` of the generated demos defaults to
+        the source's; `subtasks` to the task's; other keywords go to `RetargetConfig`."""
+        if mode not in ("successes", "attempts"):
+            raise ValueError(f"mode must be 'successes' or 'attempts', got {mode!r}")
+        if num_demos < 1:
+            raise ValueError(f"num_demos must be >= 1, got {num_demos}")
+        self.num_demos = num_demos
+        self.mode = mode
+        self.action_kind = action_kind
+        self.subtasks = subtasks
+        self.max_attempts = max_attempts or 20 * num_demos
+        self.retarget = RetargetConfig(**config)
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "transform": "SE3Retarget",
+            "num_demos": self.num_demos,
+            "mode": self.mode,
+            "action_kind": self.action_kind,
+            "subtasks": None if self.subtasks is None else [asdict(s) for s in self.subtasks],
+            "max_attempts": self.max_attempts,
+            **asdict(self.retarget),
+        }
+
+    def __repr__(self) -> str:
+        return f"SE3Retarget(num_demos={self.num_demos}, mode={self.mode!r}, selection={self.retarget.selection!r})"
+
+    def retargeter(self, episodes: EpisodeSet) -> Retargeter:
+        """A Retargeter over the episodes in this process (its own MuJoCo scene)."""
+        task = task_from_env_args(episodes.meta.env_args)
+        kind = self.action_kind or episodes.meta.action_space.kind
+        env = TaskEnv(task, action_kind=kind)
+        source_env = (
+            env
+            if kind == episodes.meta.action_space.kind
+            else TaskEnv(task, action_kind=episodes.meta.action_space.kind)
+        )
+        sources = load_sources(episodes, source_env)
+        return Retargeter(env, sources, self.subtasks or task.subtasks, self.retarget)
+
+    def generate(
+        self,
+        episodes: EpisodeSet,
+        *,
+        seed: int = 0,
+        num_workers: int = 0,
+        progress: Callable[[int], None] | None = None,
+    ) -> tuple[EpisodeSet, GenerationReport]:
+        """Run trials 0, 1, 2, ... until `num_demos` successes (or attempts); returns the successful demos,
+        in trial order, and the report of every trial run."""
+        trials: list[Trial] = []
+        if num_workers and num_workers > 1:
+            ctx = get_context("spawn")
+            with ProcessPoolExecutor(
+                num_workers, mp_context=ctx, initializer=_init_worker, initargs=(self, _light(episodes))
+            ) as pool:
+                next_trial = 0
+                batch = 4 * num_workers
+                while not self._done(trials) and next_trial < self.max_attempts:
+                    ids = range(next_trial, min(next_trial + batch, self.max_attempts))
+                    next_trial = ids.stop
+                    for t in pool.map(_work, [(seed, i) for i in ids]):
+                        trials.append(t)
+                        if progress and t.success:
+                            progress(1)
+        else:
+            r = self.retargeter(episodes)
+            for i in range(self.max_attempts):
+                if self._done(trials):
+                    break
+                t = r.attempt(seed, i)
+                trials.append(t)
+                if progress and t.success:
+                    progress(1)
+        trials = self._trim(trials)
+        demos = [t.episode for t in trials if t.success]
+        for j, ep in enumerate(demos):
+            ep.name = f"demo_{j}"
+        causes = Counter(("success" if t.success else t.cause) for t in trials)
+        meta = TaskEnv(task_from_env_args(episodes.meta.env_args), action_kind=self._kind(episodes)).meta()
+        meta.cameras = episodes.meta.cameras
+        report = GenerationReport(len(trials), len(demos), dict(causes), self._kind(episodes))
+        return EpisodeSet(demos, meta), report
+
+    def __call__(self, episodes: EpisodeSet) -> EpisodeSet:
+        return self.generate(episodes)[0]
+
+    def _kind(self, episodes: EpisodeSet) -> str:
+        return self.action_kind or episodes.meta.action_space.kind
+
+    def _done(self, trials: list[Trial]) -> bool:
+        if self.mode == "attempts":
+            return len(trials) >= self.num_demos
+        return sum(t.success for t in trials) >= self.num_demos
+
+    def _trim(self, trials: list[Trial]) -> list[Trial]:
+        """Keep trials in index order up to the one that completes the count, so that the result is the
+        same whether trials ran one by one or in parallel batches."""
+        trials = sorted(trials, key=lambda t: t.index)
+        if self.mode == "attempts":
+            return trials[: self.num_demos]
+        wins = 0
+        for n, t in enumerate(trials):
+            wins += t.success
+            if wins >= self.num_demos:
+                return trials[: n + 1]
+        return trials
+
+
+def _light(episodes: EpisodeSet) -> EpisodeSet:
+    import dataclasses
+
+    import numpy as np
+
+    light = [
+        dataclasses.replace(e, obs={k: v for k, v in e.obs.items() if np.ndim(v) < 3}, next_obs={})
+        for e in episodes
+    ]
+    return EpisodeSet(light, episodes.meta, path=episodes.path)
+
+
+_worker: Retargeter | None = None
+
+
+def _init_worker(transform: SE3Retarget, episodes: EpisodeSet) -> None:
+    global _worker
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    _worker = transform.retargeter(episodes)
+
+
+def _work(args: tuple[int, int]) -> Trial:
+    assert _worker is not None
+    return _worker.attempt(*args)
