@@ -105,17 +105,24 @@ class Retargeter:
         self.causes: Counter = Counter()
 
     # ---- one trial -----------------------------------------------------------------------------------
-    def attempt(self, seed: int, trial: int) -> Trial:
+    def attempt(
+        self, seed: int, trial: int, *, initial_state: np.ndarray | None = None, source: int | None = None
+    ) -> Trial:
+        """Trial `trial` of run `seed`. `initial_state` replaces the drawn scene and `source` fixes the
+        source demo (both for checks: retargeting a demo onto its own scene must reproduce it)."""
         cfg, env = self.config, self.env
         rng = np.random.default_rng([seed, trial, STREAM])
         env.reset(rng)
+        if initial_state is not None:
+            env.set_state(initial_state)
         lo, hi = cfg.offset_range
         self._offsets = {
             arm: [int(rng.integers(lo, hi + 1)) for _ in subs] for arm, subs in self.arm_subtasks.items()
         }
         self._bounds: dict[int, dict[str, list[tuple[int, int]]]] = {}
         self._sync: dict[str, dict] = {}
-        self._trial_source: int | None = None  # the one source of every arm when not per_subtask
+        self._fixed_source = source is not None
+        self._trial_source: int | None = source  # the one source of every arm when not per_subtask
         arms = {arm: _ArmState(list(subs)) for arm, subs in self.arm_subtasks.items()}
         for arm, st in arms.items():
             st.last_target = env.controllers[arm].eef_pose()
@@ -238,7 +245,7 @@ class Retargeter:
 
     def _select(self, arm: str, st: _ArmState, sub: Subtask, rng) -> int:
         cfg = self.config
-        if not cfg.per_subtask and self._trial_source is not None:
+        if self._trial_source is not None and (not cfg.per_subtask or self._fixed_source):
             return self._trial_source
         n = len(self.sources)
         if cfg.selection == "random" or sub.target not in self.env.task.objects:
@@ -281,14 +288,15 @@ class Retargeter:
         a = self.arms.index(arm)
         return transform_path(T, src.target[s:e, a]), src.gripper[s:e, a]
 
-    def _bridge_len(self, arm: str, st: _ArmState, first: np.ndarray) -> int:
+    def _bridge_len(self, arm: str, st: _ArmState, path: np.ndarray) -> int:
+        """Steps bridging the last commanded pose into `path`; none when the gap is no larger than one
+        step of the path itself (retargeting a demo onto its own scene then adds nothing)."""
         cfg = self.config
-        dp, dr = pose_distance(st.last_target, first[0])
-        if dp < 1e-4 and dr < 1e-3:  # already there (e.g. retargeting onto the source's own scene)
+        dp, dr = pose_distance(st.last_target, path[0])
+        step_p, step_r = pose_distance(path[0], path[1]) if len(path) > 1 else (0.0, 0.0)
+        if dp <= max(step_p, 1e-4) * 1.0001 and dr <= max(step_r, 1e-3) * 1.0001:
             return 0
-        return bridge_steps(
-            st.last_target, first[0], cfg.interp_steps, cfg.interp_speed, cfg.interp_rot_speed
-        )
+        return bridge_steps(st.last_target, path[0], cfg.interp_steps, cfg.interp_speed, cfg.interp_rot_speed)
 
     def _enqueue(
         self,

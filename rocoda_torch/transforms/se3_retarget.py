@@ -74,7 +74,8 @@ class SE3Retarget:
         }
 
     def __repr__(self) -> str:
-        return f"SE3Retarget(num_demos={self.num_demos}, mode={self.mode!r}, selection={self.retarget.selection!r})"
+        selection = self.retarget.selection
+        return f"SE3Retarget(num_demos={self.num_demos}, mode={self.mode!r}, selection={selection!r})"
 
     def retargeter(self, episodes: EpisodeSet) -> Retargeter:
         """A Retargeter over the episodes in this process (its own MuJoCo scene)."""
