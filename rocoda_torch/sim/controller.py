@@ -24,6 +24,8 @@ ROT_SCALE = 0.5
 DAMPING = 1e-2  # DLS damping, squared below
 NULL_GAIN = 0.2  # fraction of the distance to the ready pose closed per step in the null space
 ABS_IK_ITERS = 30
+_DAMPING_6 = DAMPING**2 * np.eye(6)
+_EYE_7 = np.eye(7)
 
 
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -149,10 +151,9 @@ class ArmController:
         err = np.concatenate(
             (goal[:3, 3] - current[:3, 3], axis_angle_between(current[:3, :3], goal[:3, :3]))
         )
-        JJt = J @ J.T + (DAMPING**2) * np.eye(6)
-        J_pinv = J.T @ np.linalg.solve(JJt, np.eye(6))
+        J_pinv = J.T @ np.linalg.inv(J @ J.T + _DAMPING_6)
         dq = J_pinv @ err
-        dq += (np.eye(7) - J_pinv @ J) @ (NULL_GAIN * (self.q_rest - q))
+        dq += (_EYE_7 - J_pinv @ J) @ (NULL_GAIN * (self.q_rest - q))
         return np.clip(q + dq, self.lo, self.hi)
 
     def solve_ik(self, goal: np.ndarray, q_init: np.ndarray, *, iterations: int = ABS_IK_ITERS) -> np.ndarray:

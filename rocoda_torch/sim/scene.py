@@ -65,6 +65,7 @@ class Scene:
             self._id(mujoco.mjtObj.mjOBJ_BODY, name)
         self.geom_entity = self._geom_entities(arms)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._geom_cache: dict[tuple[str, str], np.ndarray] = {}
         self.shadows = False
         mujoco.mj_forward(model, self.data)
 
@@ -237,19 +238,33 @@ class Scene:
         e1, e2 = pairs[:, 0], pairs[:, 1]
         return bool(np.any(((e1 == ia) & (e2 == ib)) | ((e1 == ib) & (e2 == ia))))
 
-    def geoms_in_contact(self, geom_a: set[int], geom_b: set[int]) -> bool:
+    def geoms_in_contact(self, geom_a, geom_b) -> bool:
+        """Whether any geom of one collection touches any of the other (last forward pass)."""
         d = self.data
-        for i in range(d.ncon):
-            g1, g2 = d.contact.geom[i]
-            if (g1 in geom_a and g2 in geom_b) or (g1 in geom_b and g2 in geom_a):
-                return True
-        return False
+        n = d.ncon
+        if n == 0:
+            return False
+        g = d.contact.geom[:n]
+        # Membership masks over the model's geoms: far cheaper than np.isin for a few dozen geoms.
+        mask_a = np.zeros(self.model.ngeom, dtype=bool)
+        mask_b = np.zeros(self.model.ngeom, dtype=bool)
+        mask_a[np.fromiter(geom_a, dtype=np.int64) if not isinstance(geom_a, np.ndarray) else geom_a] = True
+        mask_b[np.fromiter(geom_b, dtype=np.int64) if not isinstance(geom_b, np.ndarray) else geom_b] = True
+        in_a, in_b = mask_a[g], mask_b[g]
+        return bool(np.any((in_a[:, 0] & in_b[:, 1]) | (in_b[:, 0] & in_a[:, 1])))
 
-    def entity_geoms(self, name: str) -> set[int]:
-        return set(np.flatnonzero(self.geom_entity == self._entity_index[name]).tolist())
+    def entity_geoms(self, name: str) -> np.ndarray:
+        """Geom ids of an entity (cached: the model's structure does not change)."""
+        key = ("entity", name)
+        if key not in self._geom_cache:
+            self._geom_cache[key] = np.flatnonzero(self.geom_entity == self._entity_index[name])
+        return self._geom_cache[key]
 
-    def body_geoms(self, body: str) -> set[int]:
-        return set(np.flatnonzero(self.model.geom_bodyid == self.body_id(body)).tolist())
+    def body_geoms(self, body: str) -> np.ndarray:
+        key = ("body", body)
+        if key not in self._geom_cache:
+            self._geom_cache[key] = np.flatnonzero(self.model.geom_bodyid == self.body_id(body))
+        return self._geom_cache[key]
 
     # ---- rendering -----------------------------------------------------------------------------------
     @property

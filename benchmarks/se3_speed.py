@@ -1,0 +1,94 @@
+"""SE3Retarget: generation success per built-in task from 10 expert source demos, and attempted trials per
+second on one core (no rendering) beside the bare physics cost of the same number of control steps."""
+
+from __future__ import annotations
+
+import os
+
+# Headless rendering unless the caller chose a backend; must precede the first mujoco import.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import time
+from collections import Counter
+
+import mujoco
+import numpy as np
+from _report import pin_to_one_core, report, table
+
+from rocoda_torch.sim.record import collect_expert_demos
+from rocoda_torch.sim.tasks import TASKS
+from rocoda_torch.transforms.se3_retarget import SE3Retarget
+
+
+def bare_physics_seconds(model: mujoco.MjModel, states: np.ndarray, substeps: int, steps: int) -> float:
+    """Time of `steps` control steps of plain mj_step on the same model, measured from the recorded
+    states of the trials (the same contacts as the trials had), with the actuators holding the joints."""
+    d = mujoco.MjData(model)
+    nq = model.nq
+    held = [(a, model.jnt_qposadr[model.actuator_trnid[a, 0]]) for a in range(model.nu)]
+    start = time.perf_counter()
+    for state in states:
+        d.qpos[:] = state[1 : 1 + nq]
+        d.qvel[:] = state[1 + nq :]
+        for a, q in held:
+            d.ctrl[a] = d.qpos[q]
+        mujoco.mj_step(model, d, nstep=substeps)
+    return (time.perf_counter() - start) * steps / len(states)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="a run of under a minute")
+    args = parser.parse_args()
+    pinned = pin_to_one_core()
+    attempts = 10 if args.quick else 50
+    tasks = ["stack_three"] if args.quick else sorted(TASKS)
+    rows, results = [], {}
+    for name in tasks:
+        demos, _ = collect_expert_demos(name, 10, seed=0, cameras=())
+        se3 = SE3Retarget(attempts, mode="attempts")
+        r = se3.retargeter(demos)
+        start = time.perf_counter()
+        trials = [r.attempt(0, i) for i in range(attempts)]
+        elapsed = time.perf_counter() - start
+        steps = sum(t.steps for t in trials)
+        recorded = np.concatenate([t.episode.states for t in trials if t.success])
+        bare = bare_physics_seconds(r.env.model, recorded, r.env.substeps, steps)
+        wins = sum(t.success for t in trials)
+        causes = Counter(t.cause for t in trials if not t.success)
+        rows.append(
+            [
+                name,
+                f"{wins}/{attempts}",
+                f"{100 * wins / attempts:.0f}%",
+                f"{attempts / elapsed:.2f}",
+                f"{steps / attempts:.0f}",
+                f"{elapsed / bare:.2f}",
+                "; ".join(f"{c} x{n}" for c, n in causes.most_common()) or "-",
+            ]
+        )
+        if name == "stack_three":
+            results["trials_per_s"] = attempts / elapsed
+            results["physics_ratio_vs_bare"] = elapsed / bare
+            results["success_rate"] = wins / attempts
+    body = (
+        f"10 expert source demos per task (seed 0), {attempts} attempted trials each (seeds (0, i)), delta "
+        f"end-effector actions, default settings (nearest-object source selection among the top 3, one "
+        f"source demo per trial, boundary offsets 10-20 steps, action noise 0.05); one process, {pinned}, "
+        "no rendering. 'ours / bare physics' is the time of the trials over the time of plain `mj_step` for "
+        "the same number of control steps on the same model, started from the trials' recorded states.\n\n"
+        + table(
+            ["task", "successes", "rate", "trials / s", "steps / trial", "ours / bare physics", "failures"],
+            rows,
+        )
+        + "\n\nTargets on stack_three: >= 5 trials/s per core, within 2x of bare physics. For comparison, on "
+        "this kind of machine NVIDIA MimicGen on robosuite 1.4.1 Stack (two cubes, its core settings) "
+        "succeeded in 93 % of 30 attempts at 2.4 s per attempted trial without cameras (shared machine "
+        "notes); MimicGen users report 20-30 % success on hard tasks as normal."
+    )
+    report("se3_speed", "SE3Retarget generation", body, results, args.quick)
+
+
+if __name__ == "__main__":
+    main()
