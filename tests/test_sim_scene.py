@@ -200,3 +200,17 @@ def test_initial_states_depend_only_on_seed_and_index(env):
     for name in ("cube_red", "cube_green", "cube_blue"):
         pos, _ = env.scene.object_pose(name)
         assert abs(pos[2] - (TABLE_TOP + HALF)) < 2e-3
+
+
+@pytest.mark.parametrize("name", ["stack_three", "pick_place", "transport"])
+def test_success_signals_agree_with_the_success_check(name):
+    """Loops that read success from the signals must see what task.success sees, at every step."""
+    env = TaskEnv(make_task(name))
+    attempt = record_expert(env, seed=4, index=0)
+    assert attempt.success
+    final = env.get_state()
+    checked = [*attempt.episode.states[:: max(1, len(attempt.episode) // 40)], final]
+    for state in checked:
+        env.set_state(state)
+        signals = env.signals()
+        assert all(signals[s] for s in env.task.success_signals) == env.success()

@@ -152,13 +152,13 @@ class Retargeter:
             env.step(action)
             step += 1
             signals = env.signals()
-            ever_success |= env.success()
+            ever_success |= self._succeeded(signals)
             cause = self._check(checks, signals, step)
             if cause:
                 break
         else:
             cause = "ran out of steps"
-        success = not cause and (env.success() if cfg.require_final_success else ever_success)
+        success = not cause and (self._succeeded(signals) if cfg.require_final_success else ever_success)
         if not cause and not success:
             cause = "task not achieved"
         self.causes[cause or "success"] += 1
@@ -408,6 +408,10 @@ class Retargeter:
                 parts.append(np.concatenate((st.last_q, [grip])))
             targets.append(pose)
         return np.concatenate(parts), np.stack(targets)
+
+    def _succeeded(self, signals: dict[str, bool]) -> bool:
+        names = self.env.task.success_signals
+        return all(signals[n] for n in names) if names else self.env.success()
 
     def _check(self, checks: list, signals: dict[str, bool], step: int) -> str:
         for item in list(checks):

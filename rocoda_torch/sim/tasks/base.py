@@ -60,6 +60,9 @@ class Task(ABC):
     # the source object onto the new one.
     symmetries: dict[str, int | str] = {}
     subtasks: tuple[Subtask, ...] = ()
+    # When the task's success is exactly "all of these signals are on", loops that already read the
+    # signals every step get success from them instead of checking the scene a second time.
+    success_signals: tuple[str, ...] = ()
 
     @abstractmethod
     def build_xml(self) -> str:

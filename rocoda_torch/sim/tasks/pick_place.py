@@ -162,6 +162,7 @@ class PickPlace(Task):
     cameras = ("agentview", "robot0_eye_in_hand")
     horizon = 400
     colour_is_causal = False
+    success_signals = ("place",)
     symmetries = {TARGET: 0}
     subtasks = (Subtask(ARM, "grasp", TARGET), Subtask(ARM, None, "basket"))
 

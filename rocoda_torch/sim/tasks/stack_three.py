@@ -66,6 +66,7 @@ class StackThree(Task):
     cameras = ("agentview", "robot0_eye_in_hand")
     horizon = 500
     colour_is_causal = True
+    success_signals = ("stack_green", "stack_blue")
     symmetries = dict.fromkeys(ORDER, "cube")
     subtasks = (
         Subtask(ARM, "grasp_green", "cube_green"),

@@ -126,6 +126,7 @@ class Transport(Task):
     cameras = ("agentview", "robot0_eye_in_hand", "robot1_eye_in_hand")
     horizon = 350
     symmetries = {"cube": "cube"}
+    success_signals = ("place_cube", "place_hammer")
     subtasks = (
         Subtask(GIVER, "grasp_hammer", "hammer"),
         # The giver carries the hammer to a meeting point in the world, so its part is not moved with it.
