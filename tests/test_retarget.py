@@ -104,8 +104,11 @@ def test_generated_demos_succeed_replay_and_record_provenance(stack):
         assert {s["source"] for s in segs} <= set(stack.names)
         states = replay_actions(env, ep.states[0], ep.actions)
         assert np.array_equal(states, ep.states)  # bit-exact replay of the generated actions
-        env.step(ep.actions[-1] * 0 + np.r_[np.zeros(6), -1.0])
-        assert env.task.success(env.scene) or ep.rewards.max() == 1.0
+        succeeded = False
+        for state in [*states[1:], env.get_state()]:  # the replay reaches a state where the task is done
+            env.set_state(state)
+            succeeded |= env.success()
+        assert succeeded
         # Scenes are new: object poses differ from every source's start.
         for src in stack:
             assert not np.allclose(
@@ -189,3 +192,41 @@ def test_bad_configuration_is_refused():
         SE3Retarget(1, offset_range=(5, 2))
     with pytest.raises(ValueError, match="num_demos must be >= 1"):
         SE3Retarget(0)
+
+
+def place_cubes_in_a_row(scene, rng) -> None:
+    """A user pose sampler: the three cubes on a line across the table, in a random order."""
+    ys = rng.permutation([-0.15, 0.0, 0.15])
+    for name, y in zip(("cube_red", "cube_green", "cube_blue"), ys, strict=True):
+        scene.set_object_pose(name, [0.05, y, 0.821], [1.0, 0.0, 0.0, 0.0])
+
+
+def test_user_pose_sampler_places_the_new_scenes(stack):
+    out, _ = SE3Retarget(2, pose_sampler=place_cubes_in_a_row).generate(stack, seed=4)
+    assert len(out) == 2
+    for ep in out:
+        start = {n: ep.datagen.object_poses[n][0][:3, 3] for n in ("cube_red", "cube_green", "cube_blue")}
+        assert sorted(round(p[1], 2) for p in start.values()) == [-0.15, 0.0, 0.15]
+        assert all(abs(p[0] - 0.05) < 0.005 for p in start.values())
+    assert (
+        SE3Retarget(1, pose_sampler=place_cubes_in_a_row)
+        .config()["pose_sampler"]
+        .endswith("place_cubes_in_a_row")
+    )
+
+
+def test_subtasks_from_gripper_phases_with_inferred_targets(stack):
+    se3 = SE3Retarget(3, subtasks="phases")
+    r = se3.retargeter(stack)
+    inferred = [(s.signal, s.target) for s in r.arm_subtasks["robot0"]]
+    assert inferred == [
+        ("robot0_phase0_end", "cube_green"),  # reach: the fingers close on green
+        ("robot0_phase1_end", "cube_red"),  # carry: green is let go onto red
+        ("robot0_phase2_end", "cube_blue"),
+        ("robot0_phase3_end", "cube_green"),
+        (None, None),  # the retreat
+    ]
+    out, report = se3.generate(stack, seed=0)
+    assert len(out) == 3 and report.successes == 3
+    with pytest.raises(ValueError, match="subtasks must be"):
+        SE3Retarget(1, subtasks="signals")

@@ -11,6 +11,7 @@ arms (same `sync` label) wait for each other, come from one source demo and move
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,6 +20,7 @@ from ..episodes import DatagenInfo, Episode, Provenance
 from ..geometry import matrix_to_axis_angle
 from ..sim.env import TaskEnv
 from ..sim.kinematics import ArmKinematics
+from ..sim.scene import Scene
 from ..sim.tasks.base import Subtask
 from .poses import bridge_steps, interpolate, pose_distance, symmetric_transform, transform_path
 from .sources import SourceDemo, subtask_bounds
@@ -82,11 +84,21 @@ class _ArmState:
 
 class Retargeter:
     def __init__(
-        self, env: TaskEnv, sources: list[SourceDemo], subtasks: tuple[Subtask, ...], config: RetargetConfig
+        self,
+        env: TaskEnv,
+        sources: list[SourceDemo],
+        subtasks: tuple[Subtask, ...],
+        config: RetargetConfig,
+        *,
+        pose_sampler: Callable[[Scene, np.random.Generator], None] | None = None,
     ):
         if not sources:
             raise ValueError("retargeting needs at least one source demo")
         self.env, self.sources, self.config = env, sources, config
+        self.pose_sampler = pose_sampler
+        # Only signals the task itself reports can be checked during a trial (phase-end signals of
+        # subtasks made from causal phases exist in the sources only).
+        self._checkable = set(env.signals())
         self.arms = env.arms
         self.arm_subtasks = {arm: [s for s in subtasks if s.arm == arm] for arm in self.arms}
         for arm, subs in self.arm_subtasks.items():
@@ -113,6 +125,9 @@ class Retargeter:
         cfg, env = self.config, self.env
         rng = np.random.default_rng([seed, trial, STREAM])
         env.reset(rng)
+        if self.pose_sampler is not None:
+            self.pose_sampler(env.scene, rng)
+            env.set_state(env.get_state())  # forward the new poses and let every goal start from them
         if initial_state is not None:
             env.set_state(initial_state)
         lo, hi = cfg.offset_range
@@ -393,7 +408,7 @@ class Retargeter:
                     st.last_q = q
                 if k >= 0 and (not st.queue or st.queue[0][3] != k):
                     signal = st.subtasks[k].signal
-                    if signal is not None:
+                    if signal is not None and signal in self._checkable:
                         checks.append((arm, signal, step + self.config.grace_steps))
             pose, grip = st.last_target, st.last_grip
             kind = self.env.action_kind

@@ -15,10 +15,15 @@ from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from typing import Any
 
+import numpy as np
+
+from ..causal.phases import PhaseTable, segment
 from ..episodes import EpisodeSet
 from ..retarget.generate import RetargetConfig, Retargeter, Trial
+from ..retarget.phase_subtasks import add_phase_signals, infer_phase_subtasks
 from ..retarget.sources import load_sources
 from ..sim.env import TaskEnv
+from ..sim.scene import Scene
 from ..sim.tasks import task_from_env_args
 from ..sim.tasks.base import Subtask
 
@@ -44,13 +49,20 @@ class SE3Retarget:
         *,
         mode: str = "successes",
         action_kind: str | None = None,
-        subtasks: tuple[Subtask, ...] | None = None,
+        subtasks: tuple[Subtask, ...] | str | None = None,
+        pose_sampler: Callable[[Scene, np.random.Generator], None] | None = None,
         max_attempts: int | None = None,
         **config: Any,
     ) -> None:
         """`num_demos` successful demos (mode 'successes', MimicGen's guarantee mode) or `num_demos`
         attempts keeping the successes (mode 'attempts'). `action_kind` of the generated demos defaults to
-        the source's; `subtasks` to the task's; other keywords go to `RetargetConfig`."""
+        the source's. `subtasks`: the task's declared subtasks by default, a tuple of `Subtask`s, or
+        "phases" for subtasks made from the gripper phases with inferred targets (for data without
+        subtask signals). `pose_sampler(scene, rng)` places the objects of each new scene (a module-level
+        function, so worker processes can use it); the task's placement ranges otherwise. Other keywords go
+        to `RetargetConfig`."""
+        if isinstance(subtasks, str) and subtasks != "phases":
+            raise ValueError(f"subtasks must be a tuple of Subtask, 'phases' or None, got {subtasks!r}")
         if mode not in ("successes", "attempts"):
             raise ValueError(f"mode must be 'successes' or 'attempts', got {mode!r}")
         if num_demos < 1:
@@ -59,6 +71,7 @@ class SE3Retarget:
         self.mode = mode
         self.action_kind = action_kind
         self.subtasks = subtasks
+        self.pose_sampler = pose_sampler
         self.max_attempts = max_attempts or 20 * num_demos
         self.retarget = RetargetConfig(**config)
 
@@ -68,7 +81,10 @@ class SE3Retarget:
             "num_demos": self.num_demos,
             "mode": self.mode,
             "action_kind": self.action_kind,
-            "subtasks": None if self.subtasks is None else [asdict(s) for s in self.subtasks],
+            "subtasks": [asdict(s) for s in self.subtasks]
+            if isinstance(self.subtasks, tuple)
+            else self.subtasks,
+            "pose_sampler": _qualname(self.pose_sampler),
             "max_attempts": self.max_attempts,
             **asdict(self.retarget),
         }
@@ -88,7 +104,14 @@ class SE3Retarget:
             else TaskEnv(task, action_kind=episodes.meta.action_space.kind)
         )
         sources = load_sources(episodes, source_env)
-        return Retargeter(env, sources, self.subtasks or task.subtasks, self.retarget)
+        if self.subtasks == "phases":
+            phases = segment(episodes)
+            subtasks = infer_phase_subtasks(_comparable(episodes, phases), phases, source_env.scene)
+            add_phase_signals(sources, phases)
+            sources = [s for s in sources if s.name in phases.comparable]
+        else:
+            subtasks = self.subtasks or task.subtasks
+        return Retargeter(env, sources, subtasks, self.retarget, pose_sampler=self.pose_sampler)
 
     def generate(
         self,
@@ -157,6 +180,14 @@ class SE3Retarget:
             if wins >= self.num_demos:
                 return trials[: n + 1]
         return trials
+
+
+def _qualname(fn: Callable | None) -> str | None:
+    return None if fn is None else f"{fn.__module__}.{fn.__qualname__}"
+
+
+def _comparable(episodes: EpisodeSet, phases: PhaseTable) -> EpisodeSet:
+    return EpisodeSet([e for e in episodes if e.name in phases.comparable], episodes.meta, path=episodes.path)
 
 
 def _light(episodes: EpisodeSet) -> EpisodeSet:
