@@ -50,6 +50,7 @@ class CausalResample:
         settle_steps: int = 40,
         settle_tol: float = 3e-3,
         max_draws: int = 8,
+        include_sources: bool = True,
     ) -> None:
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
@@ -65,6 +66,8 @@ class CausalResample:
         self.settle_steps = settle_steps
         self.settle_tol = settle_tol
         self.max_draws = max_draws
+        # In a Dataset, the counterfactuals are added to the episodes they were drawn from.
+        self.keeps_sources = include_sources
         self._bound: _Bound | None = None
 
     @property
@@ -86,6 +89,7 @@ class CausalResample:
             "settle_steps": self.settle_steps,
             "settle_tol": self.settle_tol,
             "max_draws": self.max_draws,
+            "include_sources": self.keeps_sources,
         }
 
     def __getstate__(self) -> dict[str, Any]:

@@ -72,6 +72,7 @@ class SE3Retarget:
         self.action_kind = action_kind
         self.subtasks = subtasks
         self.pose_sampler = pose_sampler
+        self.keeps_sources = False  # like MimicGen, the generated demos replace their sources
         self.max_attempts = max_attempts or 20 * num_demos
         self.retarget = RetargetConfig(**config)
 

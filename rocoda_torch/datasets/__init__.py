@@ -1,0 +1,6 @@
+"""The drop-in Dataset: cached validated episodes, windows, worker rendering, layouts for BC frameworks."""
+
+from .dataset import AugmentedDemoDataset, compute_stats
+from .layouts import LAYOUTS, make_layout
+
+__all__ = ["LAYOUTS", "AugmentedDemoDataset", "compute_stats", "make_layout"]

@@ -1,0 +1,57 @@
+"""Training windows over episodes: a frame stack of `obs_horizon` steps ending at t and an action chunk of
+`action_horizon` steps starting at t, padded at the episode's edges by repeating the edge step, with masks
+that say which entries are padding (as LeRobot's `*_is_pad` and ACT's `is_pad`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Window:
+    episode: int
+    t: int
+    obs_frames: np.ndarray  # (obs_horizon,) step indices, clamped into the episode
+    obs_is_pad: np.ndarray  # (obs_horizon,) bool
+    action_steps: np.ndarray  # (action_horizon,) step indices, clamped
+    action_is_pad: np.ndarray  # (action_horizon,) bool
+
+
+class WindowIndex:
+    """Sample i -> (episode, t) for every step of every episode, in order."""
+
+    def __init__(self, lengths: list[int], obs_horizon: int = 1, action_horizon: int = 1) -> None:
+        if obs_horizon < 1 or action_horizon < 1:
+            raise ValueError(
+                f"obs_horizon and action_horizon must be >= 1, got {obs_horizon}, {action_horizon}"
+            )
+        if not lengths or min(lengths) < 1:
+            raise ValueError("every episode needs at least one step")
+        self.lengths = list(lengths)
+        self.obs_horizon, self.action_horizon = obs_horizon, action_horizon
+        self.starts = np.concatenate(([0], np.cumsum(self.lengths)))
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def locate(self, i: int) -> tuple[int, int]:
+        if not 0 <= i < len(self):
+            raise IndexError(f"sample index {i} out of range for {len(self)} samples")
+        e = int(np.searchsorted(self.starts, i, side="right") - 1)
+        return e, int(i - self.starts[e])
+
+    def window(self, i: int) -> Window:
+        e, t = self.locate(i)
+        T = self.lengths[e]
+        raw_obs = np.arange(t - self.obs_horizon + 1, t + 1)
+        raw_act = np.arange(t, t + self.action_horizon)
+        return Window(
+            episode=e,
+            t=t,
+            obs_frames=np.clip(raw_obs, 0, T - 1),
+            obs_is_pad=raw_obs < 0,
+            action_steps=np.clip(raw_act, 0, T - 1),
+            action_is_pad=raw_act > T - 1,
+        )

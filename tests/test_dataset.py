@@ -1,0 +1,204 @@
+"""AugmentedDemoDataset end to end: cache, windows, worker rendering, layouts, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from rocoda_torch.datasets import AugmentedDemoDataset
+from rocoda_torch.sim.record import collect_expert_demos
+from rocoda_torch.transforms import CausalResample, ColorJitter, ProprioNoise, ResizeCrop, SE3Retarget
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def demos():
+    episodes, _ = collect_expert_demos("stack_three", 4, seed=0, cameras=())
+    return episodes
+
+
+def pipeline(num: int = 4):
+    return [
+        SE3Retarget(num),
+        CausalResample(num_per_episode=1),
+        CausalResample(mode="online"),
+        ResizeCrop(),
+        ColorJitter.for_task("stack_three"),  # colour is causal in stack_three: off
+        ProprioNoise(0.01),
+    ]
+
+
+@pytest.fixture(scope="module")
+def built(demos, tmp_path_factory):
+    cache = tmp_path_factory.mktemp("cache")
+    ds = AugmentedDemoDataset(
+        demos,
+        pipeline(),
+        cameras=["agentview"],
+        image_size=SIZE,
+        obs_horizon=2,
+        action_horizon=4,
+        cache_dir=cache,
+        progress=False,
+    )
+    return ds, cache
+
+
+def test_build_runs_stages_in_order_and_caches(built, demos):
+    ds, _ = built
+    # 4 generated demos, plus one counterfactual of each (CausalResample keeps its sources).
+    assert len(ds.episodes) == 8
+    assert sum(e.provenance.augmentation == "SE3Retarget" for e in ds.episodes) == 4
+    assert sum(e.provenance.augmentation == "CausalResample" for e in ds.episodes) == 4
+    assert ds.cache.complete and (ds.cache.dir / "stage_0.hdf5").exists()
+    assert len(ds) == sum(len(e) for e in ds.episodes)
+    assert all(np.ndim(v) == 2 for e in ds.episodes for v in e.obs.values())  # states, no frames, cached
+
+
+def test_second_construction_reuses_and_a_changed_config_rebuilds(built, demos, monkeypatch):
+    ds, cache = built
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the cached stage was generated again")
+
+    monkeypatch.setattr(SE3Retarget, "generate", refuse)
+    monkeypatch.setattr(CausalResample, "generate", refuse)
+    again = AugmentedDemoDataset(
+        demos, pipeline(), cameras=["agentview"], image_size=SIZE, cache_dir=cache, progress=False
+    )
+    assert again.cache.dir == ds.cache.dir
+    for a, b in zip(again.episodes, ds.episodes, strict=True):
+        assert np.array_equal(a.states, b.states)
+    with pytest.raises(AssertionError, match="generated again"):
+        AugmentedDemoDataset(demos, pipeline(num=3), cameras=["agentview"], cache_dir=cache, progress=False)
+
+
+def test_an_interrupted_build_resumes_and_never_looks_complete(demos, tmp_path, monkeypatch):
+    original = CausalResample.generate
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(CausalResample, "generate", killed)
+    stages = [SE3Retarget(2), CausalResample(num_per_episode=1)]
+    with pytest.raises(KeyboardInterrupt):
+        AugmentedDemoDataset(demos, stages, cache_dir=tmp_path, progress=False)
+    (folder,) = list(tmp_path.iterdir())
+    assert (folder / "stage_0.hdf5").exists() and not (folder / "manifest.json").exists()
+    assert not list(folder.glob("stage_1*")) and not list(folder.glob(".*partial*"))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("stage 0 ran again")
+
+    monkeypatch.setattr(SE3Retarget, "generate", refuse)
+    monkeypatch.setattr(CausalResample, "generate", original)
+    ds = AugmentedDemoDataset(demos, stages, cache_dir=tmp_path, progress=False)
+    assert ds.cache.complete and len(ds.episodes) == 4
+
+
+def test_items_have_the_declared_shapes_and_pads(built):
+    ds, _ = built
+    item = ds.canonical_item(0)
+    assert item["images"]["agentview"].shape == (2, 3, SIZE, SIZE)
+    assert item["images"]["agentview"].dtype == torch.float32
+    assert item["actions"].shape == (4, 7)
+    assert item["obs_is_pad"].tolist() == [True, False]  # t = 0: the frame before is padding
+    last = ds.index.starts[1] - 1  # the last step of episode 0: the chunk runs past its end
+    assert ds.canonical_item(int(last))["action_is_pad"].tolist() == [False, True, True, True]
+    assert set(ds.stats) == {"actions", *ds.obs_keys} and ds.stats["actions"]["mean"].shape == (7,)
+
+
+@pytest.mark.parametrize(
+    ("layout", "keys"),
+    [
+        ("robomimic", {"obs", "actions"}),
+        ("lerobot", {"observation.state", "observation.images.agentview", "action", "action_is_pad"}),
+        ("act", {"image", "qpos", "actions", "is_pad"}),
+        ("diffusion_policy", {"obs", "action"}),
+    ],
+)
+def test_dataloader_with_two_workers_in_each_layout(demos, built, layout, keys):
+    _, cache = built
+    ds = AugmentedDemoDataset(
+        demos,
+        pipeline(),
+        cameras=["agentview"],
+        image_size=SIZE,
+        obs_horizon=2,
+        action_horizon=4,
+        layout=layout,
+        cache_dir=cache,
+        progress=False,
+    )
+    batch = next(
+        iter(
+            DataLoader(
+                ds, batch_size=3, num_workers=2, shuffle=True, generator=torch.Generator().manual_seed(0)
+            )
+        )
+    )
+    assert keys <= set(batch)
+    if layout == "robomimic":  # robomimic's image convention: uint8 HWC
+        img = batch["obs"]["agentview_image"]
+        assert img.dtype == torch.uint8 and img.shape == (3, 2, SIZE, SIZE, 3)
+        assert batch["actions"].shape == (3, 4, 7)
+    if layout == "lerobot":
+        assert batch["observation.images.agentview"].dtype == torch.float32
+        assert batch["observation.images.agentview"].shape == (3, 2, 3, SIZE, SIZE)
+        assert batch["observation.state"].shape == (
+            3,
+            2,
+            sum(ds.stats[k]["mean"].numel() for k in ds.state_keys),
+        )
+        assert batch["action"].shape == (3, 4, 7) and batch["action_is_pad"].dtype == torch.bool
+        assert batch["index"].dtype == torch.int64
+    if layout == "act":
+        assert batch["image"].shape == (3, 1, 3, SIZE, SIZE) and batch["is_pad"].shape == (3, 4)
+
+
+def test_same_seed_and_epoch_give_identical_batches_for_0_and_2_workers(built):
+    ds, _ = built
+    order = list(range(0, len(ds), max(1, len(ds) // 12)))[:12]
+
+    def batches(workers: int) -> list[dict]:
+        loader = DataLoader(torch.utils.data.Subset(ds, order), batch_size=4, num_workers=workers)
+        return list(loader)
+
+    for epoch in (0, 1):
+        ds.set_epoch(epoch)
+        a, b = batches(0), batches(2)
+        for x, y in zip(a, b, strict=True):
+            assert torch.equal(x["images"]["agentview"], y["images"]["agentview"])
+            assert torch.equal(x["obs"]["object"], y["obs"]["object"])
+            assert torch.equal(x["obs"]["robot0_eef_pos"], y["obs"]["robot0_eef_pos"])
+    ds.set_epoch(0)
+    first = ds.canonical_item(order[3])
+    ds.set_epoch(1)
+    second = ds.canonical_item(order[3])
+    ds.set_epoch(0)
+    assert not torch.equal(first["obs"]["robot0_eef_pos"], second["obs"]["robot0_eef_pos"])  # new noise
+    assert torch.equal(first["actions"], second["actions"])  # actions are never augmented
+
+
+def test_online_counterfactuals_move_objects_and_keep_the_arm(built):
+    ds, _ = built
+    moved = 0
+    for i in range(0, len(ds), 25):
+        item = ds.canonical_item(i)
+        w = ds.index.window(i)
+        ep = ds.episodes[w.episode]
+        cached = torch.as_tensor(np.asarray(ep.obs["object"])[w.obs_frames], dtype=torch.float32)
+        moved += not torch.allclose(item["obs"]["object"], cached)
+        joints = torch.as_tensor(np.asarray(ep.obs["robot0_joint_pos"])[w.obs_frames], dtype=torch.float32)
+        assert torch.allclose(item["obs"]["robot0_joint_pos"], joints, atol=0.1)  # noise only, std 0.01
+    assert moved > 0
+
+
+def test_bad_keys_are_reported(demos, tmp_path):
+    with pytest.raises(KeyError, match="cameras \\['sidecam'\\] are not in the scene"):
+        AugmentedDemoDataset(demos, [], cameras=["sidecam"], cache_dir=tmp_path, progress=False)
+    with pytest.raises(KeyError, match="obs keys \\['robot9_eef_pos'\\]"):
+        AugmentedDemoDataset(demos, [], obs_keys=["robot9_eef_pos"], cache_dir=tmp_path, progress=False)
