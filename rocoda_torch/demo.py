@@ -1,7 +1,8 @@
 """`rocoda demo`: the main job on a built-in task, end to end.
 
-At this stage: record source demonstrations with the task's scripted expert, write them as a robomimic
-HDF5 file with MimicGen's datagen_info, and save a preview grid of frames.
+Expert source demos -> SE3Retarget to many new demos -> CausalResample counterfactuals -> an
+AugmentedDemoDataset with online counterfactuals and visual/proprio augmentation -> a preview grid of
+original and augmented frames and a summary table.
 """
 
 from __future__ import annotations
@@ -13,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .datasets import AugmentedDemoDataset
 from .episodes import EpisodeSet
 from .io.robomimic import write_robomimic
 from .sim.record import collect_expert_demos
 from .sim.tasks import DEFAULT_TASK, make_task
+from .transforms import CausalResample, ColorJitter, ProprioNoise, ResizeCrop, SE3Retarget
 
 
 def run_demo(
@@ -26,12 +29,15 @@ def run_demo(
     seed: int = 0,
     quiet: bool = False,
     image_size: int = 84,
+    num_generated: int = 200,
+    num_workers: int = 2,
 ) -> dict[str, Path]:
-    """Make `num_demos` expert demos of `task` into `out`; returns the paths written."""
+    """Run the pipeline on `task` into `out`; returns the paths written."""
     make_task(task)  # an unknown task name fails here, before anything is written
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    timings = {}
 
     start = time.perf_counter()
     bar = _progress(num_demos, f"{task}: expert demos", quiet)
@@ -39,41 +45,123 @@ def run_demo(
         task, num_demos, seed=seed, image_size=image_size, progress=bar.update
     )
     bar.close()
-    elapsed = time.perf_counter() - start
-
+    timings["expert demos"] = time.perf_counter() - start
     source_path = out_dir / f"{task}_source.hdf5"
     write_robomimic(demos, source_path)
+
+    start = time.perf_counter()
+    transforms = [
+        SE3Retarget(num_generated),
+        CausalResample(num_per_episode=1),
+        CausalResample(mode="online"),
+        ResizeCrop(),
+        ColorJitter.for_task(task),
+        ProprioNoise(0.01),
+    ]
+    dataset = AugmentedDemoDataset(
+        source_path,
+        transforms,
+        image_size=image_size,
+        obs_horizon=2,
+        action_horizon=10,
+        seed=seed,
+        cache_dir=out_dir / "cache",
+        num_build_workers=num_workers,
+        progress=not quiet,
+    )
+    timings["augmentation (SE3Retarget, CausalResample)"] = time.perf_counter() - start
+    augmented_path = dataset.cache.stage_file(1)
+
+    start = time.perf_counter()
     preview_path = out_dir / f"{task}_preview.png"
-    save_preview(demos, preview_path)
+    save_preview(demos, dataset, preview_path, image_size=max(image_size, 128))
+    timings["preview"] = time.perf_counter() - start
 
-    lengths = [len(e) for e in demos]
-    say(f"task            {task}")
-    say(f"expert success  {num_demos}/{attempts} attempts ({100.0 * num_demos / attempts:.0f}%)")
-    say(f"steps per demo  min {min(lengths)}  mean {np.mean(lengths):.0f}  max {max(lengths)}")
-    say(f"time            {elapsed:.1f} s")
-    say(f"source demos    {source_path}")
-    say(f"preview         {preview_path}")
-    return {"source": source_path, "preview": preview_path}
+    reports = dataset.build_report
+    se3 = reports[0]["report"]
+    causal = reports[1]["report"]
+    generated = sum(e.provenance.augmentation == "SE3Retarget" for e in dataset.episodes)
+    counterfactual = sum(e.provenance.augmentation == "CausalResample" for e in dataset.episodes)
+    item = dataset[0]
+    rows = [
+        ("task", task),
+        ("expert source demos", f"{num_demos} ({num_demos}/{attempts} attempts succeeded)"),
+        (
+            "SE3Retarget",
+            f"{generated} demos from {se3['attempts']} attempts ({100 * se3['successes'] / se3['attempts']:.0f}% success)",
+        ),
+        (
+            "CausalResample (episode mode)",
+            f"{counterfactual} counterfactual episodes, {causal['draws'] - causal['accepted']} of {causal['draws']} donor draws rejected",
+        ),
+        ("dataset", f"{len(dataset.episodes)} episodes, {len(dataset):,} samples"),
+        ("one sample", ", ".join(f"{k} {tuple(v.shape)}" for k, v in _flat_tensors(item).items())),
+        *((f"time: {k}", f"{v:.1f} s") for k, v in timings.items()),
+        ("source demos", str(source_path)),
+        ("augmented episodes", str(augmented_path)),
+        ("preview", str(preview_path)),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        say(f"{k:<{width}}  {v}")
+    return {"source": source_path, "augmented": augmented_path, "preview": preview_path}
 
 
-def save_preview(demos: EpisodeSet, path: Path, rows: int = 3, frames: int = 6) -> None:
-    """A grid of camera frames: one row per demo and camera, `frames` evenly spaced steps per row."""
-    from PIL import Image
+def save_preview(demos: EpisodeSet, dataset: AugmentedDemoDataset, path: Path, image_size: int = 128) -> None:
+    """Rows: a source demo; a retargeted demo; online counterfactuals of the retargeted demo's frames;
+    the same after the sample-stage augmentations, as the model sees them. Six evenly spaced steps."""
+    from PIL import Image, ImageDraw
 
+    camera = dataset.cameras[0]
+    env = dataset._scene_env()
+    rows = []
+    source = demos[0]
+    rows.append(("source demo", [np.asarray(source.obs[f"{camera}_image"][t]) for t in _steps(len(source))]))
+    ep_index = next(i for i, e in enumerate(dataset.episodes) if e.provenance.augmentation == "SE3Retarget")
+    ep = dataset.episodes[ep_index]
+    steps = _steps(len(ep))
+    rows.append(("SE3Retarget", [_render(env, ep.states[t], camera, image_size) for t in steps]))
+    first = int(dataset.index.starts[ep_index])
+    counterfactual, augmented = [], []
+    for t in steps:
+        i = first + int(t)
+        states = dataset._states(ep, np.array([t]), i)
+        counterfactual.append(_render(env, states[0], camera, image_size))
+        item = dataset.canonical_item(i)
+        frame = item["images"][camera][-1].permute(1, 2, 0).mul(255).round().clamp(0, 255).byte().numpy()
+        augmented.append(np.asarray(Image.fromarray(frame).resize((image_size, image_size), Image.NEAREST)))
+    rows.append(("+ CausalResample (online)", counterfactual))
+    rows.append(("+ resize/crop, proprio noise", augmented))
     tiles = []
-    for ep in list(demos)[:rows]:
-        for cam in demos.meta.cameras:
-            images = ep.obs.get(f"{cam}_image")
-            if images is None:
-                continue
-            idx = np.linspace(0, len(ep) - 1, frames).round().astype(int)
-            tiles.append(np.concatenate([np.asarray(images[i]) for i in idx], axis=1))
-    if not tiles:
-        raise ValueError("no camera observations to preview")
-    grid = np.concatenate(tiles, axis=0)
+    for label, frames in rows:
+        frames = [np.asarray(Image.fromarray(f).resize((image_size, image_size))) for f in frames]
+        strip = Image.fromarray(np.concatenate(frames, axis=1))
+        draw = ImageDraw.Draw(strip)
+        draw.rectangle((0, 0, 8 + 6 * len(label), 14), fill=(0, 0, 0))
+        draw.text((4, 2), label, fill=(255, 255, 255))
+        tiles.append(np.asarray(strip))
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}.png")
-    Image.fromarray(grid).save(tmp)
+    Image.fromarray(np.concatenate(tiles, axis=0)).save(tmp)
     os.replace(tmp, path)
+
+
+def _steps(length: int, count: int = 6) -> np.ndarray:
+    return np.linspace(0, length - 1, count).round().astype(int)
+
+
+def _render(env, state: np.ndarray, camera: str, size: int) -> np.ndarray:
+    env.scene.set_state(state)
+    return env.scene.render(camera, size, size)
+
+
+def _flat_tensors(item, prefix: str = "") -> dict:
+    out = {}
+    for k, v in item.items():
+        if isinstance(v, dict):
+            out.update(_flat_tensors(v, f"{prefix}{k}/"))
+        elif hasattr(v, "shape"):
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 class _progress:
