@@ -83,17 +83,13 @@ def run_demo(
     generated = sum(e.provenance.augmentation == "SE3Retarget" for e in dataset.episodes)
     counterfactual = sum(e.provenance.augmentation == "CausalResample" for e in dataset.episodes)
     item = dataset[0]
+    se3_rate = 100 * se3["successes"] / se3["attempts"]
+    rejected = f"{causal['draws'] - causal['accepted']} of {causal['draws']} donor draws"
     rows = [
         ("task", task),
         ("expert source demos", f"{num_demos} ({num_demos}/{attempts} attempts succeeded)"),
-        (
-            "SE3Retarget",
-            f"{generated} demos from {se3['attempts']} attempts ({100 * se3['successes'] / se3['attempts']:.0f}% success)",
-        ),
-        (
-            "CausalResample (episode mode)",
-            f"{counterfactual} counterfactual episodes, {causal['draws'] - causal['accepted']} of {causal['draws']} donor draws rejected",
-        ),
+        ("SE3Retarget", f"{generated} demos from {se3['attempts']} attempts ({se3_rate:.0f}% success)"),
+        ("CausalResample (episode mode)", f"{counterfactual} counterfactual episodes, {rejected} rejected"),
         ("dataset", f"{len(dataset.episodes)} episodes, {len(dataset):,} samples"),
         ("one sample", ", ".join(f"{k} {tuple(v.shape)}" for k, v in _flat_tensors(item).items())),
         *((f"time: {k}", f"{v:.1f} s") for k, v in timings.items()),

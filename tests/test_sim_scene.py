@@ -214,3 +214,12 @@ def test_success_signals_agree_with_the_success_check(name):
         env.set_state(state)
         signals = env.signals()
         assert all(signals[s] for s in env.task.success_signals) == env.success()
+
+
+def test_pose_only_state_renders_like_a_full_set_state(env, demo):
+    state = demo.states[len(demo) // 3]
+    env.scene.set_state(state)
+    full = env.scene.render("agentview", 48, 48)
+    env.reset(episode_rng(0, 7))
+    env.scene.set_pose_state(state)
+    assert np.array_equal(env.scene.render("agentview", 48, 48), full)

@@ -195,7 +195,7 @@ class AugmentedDemoDataset(Dataset):
         h, w = self.image_size
         frames = []
         for state in states:
-            env.scene.set_state(state)
+            env.scene.set_pose_state(state)  # positions are all a render needs
             frames.append(env.scene.render(camera, h, w))
         pixels = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float().div_(255.0)
         return tv_tensors.Image(pixels)

@@ -76,7 +76,10 @@ def world_xml(
     return f"""<mujoco model="{model_name}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"/>
-  <visual><quality shadowsize="1024"/><global offwidth="1280" offheight="1280"/></visual>
+  <!-- No multisampling and coarser round shapes: rendering twice as fast on a CPU (llvmpipe) at the
+       image sizes of behaviour cloning; set model.vis.quality.offsamples = 4 before rendering to smooth. -->
+  <visual><quality shadowsize="1024" offsamples="0" numslices="12" numstacks="8"/>
+    <global offwidth="1280" offheight="1280"/></visual>
   <default>
     {arm_defaults_xml()}
     <default class="rocoda_object"><geom contype="1" conaffinity="1" group="2" condim="4"

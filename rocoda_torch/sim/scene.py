@@ -129,6 +129,16 @@ class Scene:
     def forward(self) -> None:
         mujoco.mj_forward(self.model, self.data)
 
+    def set_pose_state(self, state: np.ndarray) -> None:
+        """Set `[time, qpos, qvel]` computing only positions (kinematics, cameras, lights): enough to
+        render, and cheaper than `set_state`. Call `set_state` before stepping or reading dynamics."""
+        m, d = self.model, self.data
+        d.time = state[0]
+        d.qpos[:] = state[1 : 1 + m.nq]
+        d.qvel[:] = state[1 + m.nq :]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+
     def detect_contacts(self, state: np.ndarray) -> np.ndarray:
         """Contacts at `state` as `contact_pairs()` gives them, computing only what collision detection
         needs (kinematics and collision, not dynamics): the fast path for validating many states. Leaves
