@@ -31,6 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--task", default="stack_three")
     demo.add_argument("--out", default="./rocoda_demo_out", metavar="DIR")
     demo.add_argument("--num-demos", type=_positive_int, default=10, metavar="N")
+    demo.add_argument(
+        "--num-generated",
+        type=_positive_int,
+        default=200,
+        metavar="N",
+        help="demos SE3Retarget generates (default 200)",
+    )
+    demo.add_argument("--workers", type=int, default=2, metavar="N", help="processes for augmentation")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(handler=_demo)
@@ -73,7 +81,15 @@ def _inspect(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from .demo import run_demo  # imported here so `inspect` works without the simulator stack
 
-    run_demo(task=args.task, out=args.out, num_demos=args.num_demos, seed=args.seed, quiet=args.quiet)
+    run_demo(
+        task=args.task,
+        out=args.out,
+        num_demos=args.num_demos,
+        seed=args.seed,
+        quiet=args.quiet,
+        num_generated=args.num_generated,
+        num_workers=args.workers,
+    )
     return 0
 
 

@@ -32,11 +32,11 @@ def run_demo(
     num_generated: int = 200,
     num_workers: int = 2,
 ) -> dict[str, Path]:
-    """Run the pipeline on `task` into `out`; returns the paths written."""
+    """Run the pipeline on `task` into `out`, print a summary; returns the paths written. `quiet`
+    silences the progress bars."""
     make_task(task)  # an unknown task name fails here, before anything is written
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     timings = {}
 
     start = time.perf_counter()
@@ -98,8 +98,8 @@ def run_demo(
         ("preview", str(preview_path)),
     ]
     width = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        say(f"{k:<{width}}  {v}")
+    for k, v in rows:  # the summary is printed even with quiet, which silences the progress bars
+        print(f"{k:<{width}}  {v}", flush=True)
     return {"source": source_path, "augmented": augmented_path, "preview": preview_path}
 
 

@@ -202,3 +202,24 @@ def test_bad_keys_are_reported(demos, tmp_path):
         AugmentedDemoDataset(demos, [], cameras=["sidecam"], cache_dir=tmp_path, progress=False)
     with pytest.raises(KeyError, match="obs keys \\['robot9_eef_pos'\\]"):
         AugmentedDemoDataset(demos, [], obs_keys=["robot9_eef_pos"], cache_dir=tmp_path, progress=False)
+
+
+def test_frame_cache_serves_the_rendered_frames(demos, tmp_path):
+    kwargs = {
+        "cameras": ["agentview"],
+        "image_size": SIZE,
+        "obs_horizon": 3,
+        "cache_dir": tmp_path,
+        "progress": False,
+    }
+    rendered = AugmentedDemoDataset(demos, [], **kwargs)
+    cached = AugmentedDemoDataset(demos, [], frame_cache=True, **kwargs)
+    assert cached.frames_path.exists() and not list(tmp_path.rglob(".*partial*"))
+    for i in (0, 1, 50, len(cached) - 1):  # padded windows (repeated rows) included
+        assert torch.equal(
+            cached.canonical_item(i)["images"]["agentview"], rendered.canonical_item(i)["images"]["agentview"]
+        )
+    batch = next(iter(DataLoader(cached, batch_size=4, num_workers=2)))
+    assert batch["images"]["agentview"].shape == (4, 3, 3, SIZE, SIZE)
+    with pytest.raises(ValueError, match="frame_cache cannot be combined with an online CausalResample"):
+        AugmentedDemoDataset(demos, [CausalResample(mode="online")], frame_cache=True, **kwargs)

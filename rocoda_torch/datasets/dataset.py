@@ -23,6 +23,7 @@ from torch.utils.data import Dataset
 from torchvision import tv_tensors
 
 from ..episodes import EpisodeSet
+from ..io.h5cache import open_readonly
 from ..io.robomimic import read_robomimic
 from ..sim.env import TaskEnv
 from ..sim.tasks import task_from_env_args
@@ -51,6 +52,7 @@ class AugmentedDemoDataset(Dataset):
         seed: int = 0,
         cache_dir: str | os.PathLike | None = None,
         num_build_workers: int = 0,
+        frame_cache: bool = False,
         progress: bool = True,
     ) -> None:
         self.transforms = transforms if isinstance(transforms, Compose) else Compose(list(transforms or []))
@@ -80,17 +82,18 @@ class AugmentedDemoDataset(Dataset):
             **(layout_kwargs or {}),
         )
         self.stats = compute_stats(self.episodes, self.obs_keys)
+        self.frames_path = self._build_frame_cache(cache_dir, progress) if frame_cache else None
 
     # ---- construction --------------------------------------------------------------------------------
     def _build(
         self, source: EpisodeSet, cache_dir, num_workers: int, progress: bool
     ) -> tuple[EpisodeSet, list[dict[str, Any]]]:
         stages = self.transforms.of_stage("episode")
-        if not stages:
-            return source, []
         key = cache_key(fingerprint(source), [t.config() for t in stages], self.seed)
         cache = EpisodeCache(cache_dir, key)
         self.cache = cache
+        if not stages:
+            return source, []
         current, reports = source, []
         for i, t in enumerate(stages):
             cached = cache.load_stage(i)
@@ -109,6 +112,48 @@ class AugmentedDemoDataset(Dataset):
             reports.append(summary)
         cache.finish({"key": key, "stages": reports, "episodes": len(current)})
         return current, reports
+
+    def _build_frame_cache(self, cache_dir, progress: bool):
+        """Render every frame of every episode for the chosen cameras once, into an HDF5 file next to the
+        episode cache, for users who prefer disk to CPU. Frames of online counterfactuals differ for every
+        item, so the two do not combine."""
+        if self.transforms.of_stage("online"):
+            raise ValueError(
+                "frame_cache cannot be combined with an online CausalResample: "
+                "its frames are new for every item"
+            )
+        h, w = self.image_size
+        path = self.cache.dir / f"frames_{'-'.join(self.cameras)}_{h}x{w}.hdf5"
+        if path.exists():
+            return path
+        import h5py
+
+        self.cache.dir.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+        env = self._scene_env()
+        bar = _Progress("rendering the frame cache", progress)
+        try:
+            with h5py.File(tmp, "w") as f:
+                sets = {
+                    cam: f.create_dataset(
+                        f"frames/{cam}", (len(self.index), h, w, 3), np.uint8, chunks=(1, h, w, 3)
+                    )
+                    for cam in self.cameras
+                }
+                row = 0
+                for ep in self.episodes:
+                    for state in np.asarray(ep.states):
+                        env.scene.set_pose_state(state)
+                        for cam, ds in sets.items():
+                            ds[row] = env.scene.render(cam, h, w)
+                        row += 1
+                        bar.update(1)
+            os.replace(tmp, path)
+        finally:
+            bar.close()
+            if tmp.exists():
+                tmp.unlink()
+        return path
 
     def _check_keys(self) -> None:
         first = self.episodes[0]
@@ -164,7 +209,7 @@ class AugmentedDemoDataset(Dataset):
         env = self._scene_env()
         states = self._states(ep, w.obs_frames, index)
         item: dict[str, Any] = {
-            "images": {cam: self._render(env, states, cam) for cam in self.cameras},
+            "images": {cam: self._images(env, states, cam, w) for cam in self.cameras},
             "obs": self._obs(ep, w.obs_frames, states, env),
             "actions": torch.as_tensor(np.asarray(ep.actions)[w.action_steps], dtype=torch.float32),
             "obs_is_pad": torch.as_tensor(w.obs_is_pad),
@@ -191,13 +236,19 @@ class AugmentedDemoDataset(Dataset):
             states = t.sample(ep.name, frames, seed=self.seed, epoch=self.epoch, index=int(index))
         return states
 
-    def _render(self, env: TaskEnv, states: np.ndarray, camera: str) -> tv_tensors.Image:
-        h, w = self.image_size
-        frames = []
-        for state in states:
-            env.scene.set_pose_state(state)  # positions are all a render needs
-            frames.append(env.scene.render(camera, h, w))
-        pixels = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float().div_(255.0)
+    def _images(self, env: TaskEnv, states: np.ndarray, camera: str, window) -> tv_tensors.Image:
+        if self.frames_path is not None:
+            rows = int(self.index.starts[window.episode]) + window.obs_frames
+            unique, inverse = np.unique(rows, return_inverse=True)  # h5py reads increasing, distinct rows
+            frames = open_readonly(str(self.frames_path))[f"frames/{camera}"][unique][inverse]
+        else:
+            h, w = self.image_size
+            rendered = []
+            for state in states:
+                env.scene.set_pose_state(state)  # positions are all a render needs
+                rendered.append(env.scene.render(camera, h, w))
+            frames = np.stack(rendered)
+        pixels = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
         return tv_tensors.Image(pixels)
 
     def _obs(self, ep, frames: np.ndarray, states: np.ndarray, env: TaskEnv) -> dict[str, torch.Tensor]:

@@ -40,12 +40,12 @@ class RetargetConfig:
     # lift after a placement then move with the support they belong to, not with the next target.
     offset_range: tuple[int, int] = (10, 20)
     interp_steps: int = 5  # minimum bridge length
-    interp_speed: float = 0.02  # metres per step at most while bridging
+    interp_speed: float = 0.03  # metres per step at most while bridging
     interp_rot_speed: float = 0.15  # radians per step at most while bridging
     action_noise: float = 0.05  # std of Gaussian noise on normalised delta actions (not the gripper)
     grace_steps: int = 15  # steps after a segment ends for its subtask signal to turn on
     require_final_success: bool = False  # True: the task must hold at the last step, not just once
-    final_hold_steps: int = 10  # steps holding the last pose after the last segment, for the task to settle
+    final_hold_steps: int = 5  # steps holding the last pose after the last segment, for the task to settle
     max_steps_factor: float = 2.0  # a trial may run this many times the longest source demo
 
     def __post_init__(self) -> None:
