@@ -8,7 +8,6 @@ original and augmented frames and a summary table.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 from .datasets import AugmentedDemoDataset
 from .episodes import EpisodeSet
 from .io.robomimic import write_robomimic
+from .progress import Progress
 from .sim.record import collect_expert_demos
 from .sim.tasks import DEFAULT_TASK, make_task
 from .transforms import CausalResample, ColorJitter, ProprioNoise, ResizeCrop, SE3Retarget
@@ -40,7 +40,7 @@ def run_demo(
     timings = {}
 
     start = time.perf_counter()
-    bar = _progress(num_demos, f"{task}: expert demos", quiet)
+    bar = Progress(f"{task}: expert demos", enabled=not quiet, total=num_demos)
     demos, attempts = collect_expert_demos(
         task, num_demos, seed=seed, image_size=image_size, progress=bar.update
     )
@@ -158,22 +158,3 @@ def _flat_tensors(item, prefix: str = "") -> dict:
         elif hasattr(v, "shape"):
             out[f"{prefix}{k}"] = v
     return out
-
-
-class _progress:
-    """A tqdm bar on stderr, or nothing when quiet."""
-
-    def __init__(self, total: int, desc: str, quiet: bool) -> None:
-        self._bar = None
-        if not quiet:
-            from tqdm import tqdm
-
-            self._bar = tqdm(total=total, desc=desc, file=sys.stderr, leave=False)
-
-    def update(self, n: int = 1) -> None:
-        if self._bar is not None:
-            self._bar.update(n)
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()

@@ -279,6 +279,15 @@ class EpisodeSet(Sequence[Episode]):
     def total_samples(self) -> int:
         return sum(len(e) for e in self._episodes)
 
+    def without_frames(self) -> EpisodeSet:
+        """The same episodes without camera frames (observations of rank 3 and more) or next_obs: what
+        the simulator stages need, cheap to send to worker processes and to cache."""
+        light = [
+            dataclasses.replace(e, obs={k: v for k, v in e.obs.items() if v.ndim < 3}, next_obs={})
+            for e in self
+        ]
+        return EpisodeSet(light, self.meta, path=self.path)
+
     def subset(self, filter_key: str) -> EpisodeSet:
         if filter_key not in self.filter_keys:
             raise KeyError(f"no filter key {filter_key!r}; have {sorted(self.filter_keys)}")

@@ -13,7 +13,6 @@ worker order or sampler; `set_epoch(e)` works like `DistributedSampler.set_epoch
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -25,6 +24,7 @@ from torchvision import tv_tensors
 from ..episodes import EpisodeSet
 from ..io.h5cache import open_readonly
 from ..io.robomimic import read_robomimic
+from ..progress import Progress
 from ..sim.env import TaskEnv
 from ..sim.tasks import task_from_env_args
 from ..transforms.compose import Compose
@@ -101,12 +101,12 @@ class AugmentedDemoDataset(Dataset):
                 current = cached
                 reports.append(cache.stage_report(i))
                 continue
-            bar = _Progress(f"{type(t).__name__} (stage {i + 1}/{len(stages)})", progress)
+            bar = Progress(f"{type(t).__name__} (stage {i + 1}/{len(stages)})", progress)
             out, report = t.generate(current, seed=self.seed, num_workers=num_workers, progress=bar.update)
             bar.close()
             if getattr(t, "keeps_sources", False):
                 out = EpisodeSet([*current, *out], current.meta)
-            out = _without_frames(out)
+            out = out.without_frames()  # the cache keeps states: frames are rendered per item
             summary = {"transform": type(t).__name__, "episodes": len(out), "report": _report_dict(report)}
             current = cache.save_stage(i, out, summary)
             reports.append(summary)
@@ -131,7 +131,7 @@ class AugmentedDemoDataset(Dataset):
         self.cache.dir.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
         env = self._scene_env()
-        bar = _Progress("rendering the frame cache", progress)
+        bar = Progress("rendering the frame cache", progress)
         try:
             with h5py.File(tmp, "w") as f:
                 sets = {
@@ -307,20 +307,3 @@ def _report_dict(report: Any) -> dict[str, Any]:
             "kept_from_source": int(sum(report.kept.values())),
         }
     return dict(vars(report))
-
-
-class _Progress:
-    def __init__(self, desc: str, enabled: bool) -> None:
-        self._bar = None
-        if enabled:
-            from tqdm import tqdm
-
-            self._bar = tqdm(desc=desc, file=sys.stderr, leave=False)
-
-    def update(self, n: int = 1) -> None:
-        if self._bar is not None:
-            self._bar.update(n)
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()

@@ -15,7 +15,6 @@ graphs and raises on a bad spec, before anything is drawn.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -103,7 +102,7 @@ class CausalResample:
     # ---- binding -------------------------------------------------------------------------------------
     def prepare(self, episodes: EpisodeSet, env: TaskEnv | None = None) -> CausalResample:
         """Bind to a dataset: phases, graphs and the sampler. Raises on a spec that does not fit the data."""
-        self._bound = _Bound(self, _light(episodes), env)
+        self._bound = _Bound(self, episodes.without_frames(), env)
         return self
 
     @property
@@ -148,7 +147,10 @@ class CausalResample:
         if num_workers and num_workers > 1:
             ctx = get_context("spawn")
             with ProcessPoolExecutor(
-                num_workers, mp_context=ctx, initializer=_init_worker, initargs=(self, _light(episodes))
+                num_workers,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(self, episodes.without_frames()),
             ) as pool:
                 for ep, st in pool.map(_work, [(seed, i, j) for i, j in jobs], chunksize=1):
                     results.append(ep)
@@ -229,15 +231,6 @@ class _Bound:
             seed=seed,
         )
         return ep, stats
-
-
-def _light(episodes: EpisodeSet) -> EpisodeSet:
-    """The episodes without camera frames: all the resampler needs, cheap to send to worker processes."""
-    light = [
-        dataclasses.replace(e, obs={k: v for k, v in e.obs.items() if np.ndim(v) < 3}, next_obs={})
-        for e in episodes
-    ]
-    return EpisodeSet(light, episodes.meta, path=episodes.path)
 
 
 _worker: _Bound | None = None

@@ -128,7 +128,10 @@ class SE3Retarget:
         if num_workers and num_workers > 1:
             ctx = get_context("spawn")
             with ProcessPoolExecutor(
-                num_workers, mp_context=ctx, initializer=_init_worker, initargs=(self, _light(episodes))
+                num_workers,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(self, episodes.without_frames()),
             ) as pool:
                 next_trial = 0
                 batch = 4 * num_workers
@@ -189,18 +192,6 @@ def _qualname(fn: Callable | None) -> str | None:
 
 def _comparable(episodes: EpisodeSet, phases: PhaseTable) -> EpisodeSet:
     return EpisodeSet([e for e in episodes if e.name in phases.comparable], episodes.meta, path=episodes.path)
-
-
-def _light(episodes: EpisodeSet) -> EpisodeSet:
-    import dataclasses
-
-    import numpy as np
-
-    light = [
-        dataclasses.replace(e, obs={k: v for k, v in e.obs.items() if np.ndim(v) < 3}, next_obs={})
-        for e in episodes
-    ]
-    return EpisodeSet(light, episodes.meta, path=episodes.path)
 
 
 _worker: Retargeter | None = None
