@@ -218,8 +218,9 @@ class AugmentedDemoDataset(Dataset):
             "episode": ep.name,
             "episode_index": w.episode,
             "t": w.t,
-            "generator": self.generator(index),
         }
+        if self.sample_transforms:  # their draws come from (seed, epoch, index)
+            item["generator"] = self.generator(index)
         for t in self.sample_transforms:
             item = t(item)
         return item

@@ -66,6 +66,7 @@ class Scene:
         self.geom_entity = self._geom_entities(arms)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._geom_cache: dict[tuple[str, str], np.ndarray] = {}
+        self._camera_names: tuple[str, ...] | None = None
         self.shadows = False
         mujoco.mj_forward(model, self.data)
 
@@ -279,8 +280,12 @@ class Scene:
     # ---- rendering -----------------------------------------------------------------------------------
     @property
     def cameras(self) -> tuple[str, ...]:
-        m = self.model
-        return tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam))
+        if self._camera_names is None:  # looked up on every render: name lookups add up
+            m = self.model
+            self._camera_names = tuple(
+                mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)
+            )
+        return self._camera_names
 
     def renderer(self, height: int, width: int) -> mujoco.Renderer:
         key = (height, width)
