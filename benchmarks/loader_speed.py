@@ -132,7 +132,6 @@ def main() -> None:
             data[i] = env.scene.render("agentview", SIZE, SIZE)
     pre = PreRendered(frames_path, np.concatenate([np.asarray(e.actions) for e in plain.episodes]))
 
-    bare = bare_renderer_fps(plain, 300 if args.quick else 1500)
     rows, results = [], {}
     for name, ds in (
         ("on-the-fly rendering", plain),
@@ -145,14 +144,21 @@ def main() -> None:
             rows.append([name, workers, f"{rate:,.0f}", f"{rate / max(workers, 1):,.0f}", per_worker])
             if ds is plain:
                 results[f"samples_per_s_w{workers}"] = rate
-    results["render_ratio_vs_bare"] = bare / results["samples_per_s_w0"]
+    # This machine's speed drifts from minute to minute: the ratio compares bare and ours measured in
+    # alternation, median of five rounds each, rather than two numbers taken minutes apart.
+    bares, ours = [], []
+    for _ in range(5):
+        bares.append(bare_renderer_fps(plain, 200 if args.quick else 600))
+        ours.append(throughput(plain, 0, 3 if args.quick else 8)[0])
+    bare = float(np.median(bares))
+    results["render_ratio_vs_bare"] = bare / float(np.median(ours))
     body = (
         f"stack_three, 10 expert demos, one camera (agentview) rendered at {SIZE}x{SIZE} per item, action "
         f"chunk 10, batch {BATCH}, shuffled; {batches} batches timed after the first. Machine: 2 cores, so 2 "
         "workers compete with the main process. Bare: `mujoco.Renderer` on the same model and states in "
-        f"this process: {bare:,.0f} fps.\n\n"
+        f"this process: {bare:,.0f} fps (median of 5 rounds, alternating with 0-worker rounds of ours).\n\n"
         + table(["pipeline", "workers", "samples / s", "per worker", "RSS per worker (MB)"], rows)
-        + "\n\nbare renderer fps / on-the-fly samples per s (0 workers): "
+        + "\n\nbare renderer fps / on-the-fly samples per s (0 workers, medians of the alternating rounds): "
         f"{results['render_ratio_vs_bare']:.2f}. Targets: >= 300 samples/s per worker, within 1.3x of bare "
         "rendering, near-linear in workers."
     )
