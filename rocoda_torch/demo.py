@@ -16,6 +16,7 @@ import numpy as np
 from .datasets import AugmentedDemoDataset
 from .episodes import EpisodeSet
 from .io.robomimic import write_robomimic
+from .pictures import label
 from .progress import Progress
 from .sim.record import collect_expert_demos
 from .sim.tasks import DEFAULT_TASK, make_task
@@ -106,7 +107,7 @@ def run_demo(
 def save_preview(demos: EpisodeSet, dataset: AugmentedDemoDataset, path: Path, image_size: int = 128) -> None:
     """Rows: a source demo; a retargeted demo; online counterfactuals of the retargeted demo's frames;
     the same after the sample-stage augmentations, as the model sees them. Six evenly spaced steps."""
-    from PIL import Image, ImageDraw
+    from PIL import Image
 
     camera = dataset.cameras[0]
     env = dataset._scene_env()
@@ -129,13 +130,9 @@ def save_preview(demos: EpisodeSet, dataset: AugmentedDemoDataset, path: Path, i
     rows.append(("+ CausalResample (online)", counterfactual))
     rows.append(("+ resize/crop, proprio noise", augmented))
     tiles = []
-    for label, frames in rows:
+    for text, frames in rows:
         frames = [np.asarray(Image.fromarray(f).resize((image_size, image_size))) for f in frames]
-        strip = Image.fromarray(np.concatenate(frames, axis=1))
-        draw = ImageDraw.Draw(strip)
-        draw.rectangle((0, 0, 8 + 6 * len(label), 14), fill=(0, 0, 0))
-        draw.text((4, 2), label, fill=(255, 255, 255))
-        tiles.append(np.asarray(strip))
+        tiles.append(label(np.concatenate(frames, axis=1), text))
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}.png")
     Image.fromarray(np.concatenate(tiles, axis=0)).save(tmp)
     os.replace(tmp, path)

@@ -12,8 +12,9 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
+from PIL import Image
 
+from rocoda_torch.pictures import label
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.transforms import CausalResample
 
@@ -26,14 +27,6 @@ SHOTS = [
     ("transport", {}, (1, 2), "agentview", None),
     ("transport", {}, (1, 2), "agentview", (0.5, 0.45, 0.8, 0.75)),  # zoom on the cube in bin_front
 ]
-
-
-def label(img: np.ndarray, text: str) -> np.ndarray:
-    pil = Image.fromarray(img)
-    draw = ImageDraw.Draw(pil)
-    draw.rectangle((0, 0, 8 + 6 * len(text), 14), fill=(0, 0, 0))
-    draw.text((4, 2), text, fill=(255, 255, 255))
-    return np.asarray(pil)
 
 
 def render(env, camera: str, size: int, crop) -> np.ndarray:

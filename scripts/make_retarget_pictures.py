@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 from PIL import Image, ImageDraw
 
+from rocoda_torch.pictures import label
 from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.sim.tasks import task_from_env_args
@@ -47,9 +48,7 @@ def tile(env: TaskEnv, episode, camera: str, size: int, text: str) -> np.ndarray
     for arm in range(eef.shape[1]):
         px = project(env, camera, eef[:, arm, :3, 3], size)
         draw.line([tuple(p) for p in px], fill=COLOURS[arm % 2], width=2)
-    draw.rectangle((0, 0, 8 + 6 * len(text), 14), fill=(0, 0, 0))
-    draw.text((4, 2), text, fill=(255, 255, 255))
-    return np.asarray(img)
+    return label(np.asarray(img), text)
 
 
 def main() -> None:

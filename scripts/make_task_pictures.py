@@ -12,21 +12,14 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
+from PIL import Image
 
+from rocoda_torch.pictures import label
 from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.record import record_expert
 from rocoda_torch.sim.tasks import TASKS, make_task
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "images"
-
-
-def label(img: np.ndarray, text: str) -> np.ndarray:
-    pil = Image.fromarray(img)
-    draw = ImageDraw.Draw(pil)
-    draw.rectangle((0, 0, 8 + 6 * len(text), 14), fill=(0, 0, 0))
-    draw.text((4, 2), text, fill=(255, 255, 255))
-    return np.asarray(pil)
 
 
 def task_picture(name: str, size: int) -> np.ndarray:

@@ -28,7 +28,8 @@ class SourceDemo:
         return len(self.gripper)
 
 
-def _per_arm(poses: np.ndarray | None, n_arms: int) -> np.ndarray | None:
+def _per_arm(poses: np.ndarray | None) -> np.ndarray | None:
+    """(T, 4, 4) poses of one arm as (T, 1, 4, 4); (T, n_arms, 4, 4) as they are."""
     if poses is None:
         return None
     poses = np.asarray(poses, dtype=np.float64)
@@ -45,10 +46,10 @@ def load_sources(episodes: EpisodeSet, env: TaskEnv) -> list[SourceDemo]:
     out = []
     for ep in episodes:
         dg = ep.datagen
-        eef = _per_arm(None if dg is None else dg.eef_pose, n)
+        eef = _per_arm(None if dg is None else dg.eef_pose)
         if eef is None:
             eef = np.stack([kin[a].fk(_arm_joints(ep, env, a)) for a in arms], axis=1)
-        target = _per_arm(None if dg is None else dg.target_pose, n)
+        target = _per_arm(None if dg is None else dg.target_pose)
         if target is None:
             target = _targets_from_actions(ep, env, eef, kin)
         gripper = _gripper(ep, env)
