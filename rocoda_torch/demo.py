@@ -122,8 +122,7 @@ def save_preview(demos: EpisodeSet, dataset: AugmentedDemoDataset, path: Path, i
     counterfactual, augmented = [], []
     for t in steps:
         i = first + int(t)
-        states = dataset._states(ep, np.array([t]), i)
-        counterfactual.append(_render(env, states[0], camera, image_size))
+        counterfactual.append(_render(env, dataset.item_states(i)[-1], camera, image_size))
         item = dataset.canonical_item(i)
         frame = item["images"][camera][-1].permute(1, 2, 0).mul(255).round().clamp(0, 255).byte().numpy()
         augmented.append(np.asarray(Image.fromarray(frame).resize((image_size, image_size), Image.NEAREST)))

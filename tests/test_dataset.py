@@ -223,3 +223,47 @@ def test_frame_cache_serves_the_rendered_frames(demos, tmp_path):
     assert batch["images"]["agentview"].shape == (4, 3, 3, SIZE, SIZE)
     with pytest.raises(ValueError, match="frame_cache cannot be combined with an online CausalResample"):
         AugmentedDemoDataset(demos, [CausalResample(mode="online")], frame_cache=True, **kwargs)
+
+
+def test_item_frames_are_renders_of_item_states_and_do_not_share_the_render_buffer(built):
+    ds, _ = built
+    plain = AugmentedDemoDataset(
+        ds.episodes,
+        [],
+        cameras=["agentview"],
+        image_size=SIZE,
+        obs_horizon=2,
+        progress=False,
+        cache_dir=ds.cache.dir.parent,
+    )
+    first, second = plain.canonical_item(10), plain.canonical_item(len(plain) - 1)
+    kept = first["images"]["agentview"].clone()
+    assert not torch.equal(kept, second["images"]["agentview"])
+    assert torch.equal(first["images"]["agentview"], kept)  # the next item's render left it alone
+    i = 37
+    scene = plain._scene_env().scene
+    states = plain.item_states(i)
+    w = plain.index.window(i)
+    assert np.array_equal(states, np.asarray(plain.episodes[w.episode].states)[w.obs_frames])
+    for state, frame in zip(states, plain.canonical_item(i)["images"]["agentview"], strict=True):
+        scene.set_pose_state(state)
+        expected = torch.from_numpy(scene.render("agentview", SIZE, SIZE)).permute(2, 0, 1).float() / 255
+        assert torch.equal(frame, expected)
+    online = ds.item_states(i)  # drawn for (seed, epoch, index): the same draw the item renders
+    assert np.array_equal(online, ds.item_states(i))
+
+
+def test_a_batch_made_together_equals_its_items_made_one_by_one(built):
+    ds, _ = built
+    indices = [5, 3, 5, len(ds) - 1, 40]  # repeats and an episode edge included
+    together = ds.__getitems__(indices)
+    for index, item in zip(indices, together, strict=True):
+        alone = ds[index]
+        assert item.keys() == alone.keys()
+        for key in ("actions", "obs_is_pad", "action_is_pad"):
+            assert torch.equal(item[key], alone[key])
+        for group in ("images", "obs"):
+            assert item[group].keys() == alone[group].keys()
+            for name in item[group]:
+                assert torch.equal(item[group][name], alone[group][name]), (index, group, name)
+        assert (item["index"], item["episode"], item["t"]) == (alone["index"], alone["episode"], alone["t"])

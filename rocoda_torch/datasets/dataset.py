@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -59,6 +59,8 @@ class AugmentedDemoDataset(Dataset):
         self._pid: int | None = None  # the process that owns the simulator below
         self._env: TaskEnv | None = None
         self._online_ready = False
+        self._table_cache: _Table | None = None
+        self._frames: np.ndarray | None = None  # this process's render buffer
         self.seed = int(seed)
         self.epoch = 0
         source_set = read_robomimic(source) if not isinstance(source, EpisodeSet) else source
@@ -82,6 +84,7 @@ class AugmentedDemoDataset(Dataset):
             **(layout_kwargs or {}),
         )
         self.stats = compute_stats(self.episodes, self.obs_keys)
+        self._table()  # made here, so that forked workers share it
         self.frames_path = self._build_frame_cache(cache_dir, progress) if frame_cache else None
 
     # ---- construction --------------------------------------------------------------------------------
@@ -186,6 +189,8 @@ class AugmentedDemoDataset(Dataset):
         state["_env"] = None  # MuJoCo models and GL contexts stay in their process
         state["_pid"] = None
         state["_online_ready"] = False
+        state["_table_cache"] = None  # a spawned worker makes its own rather than unpickling a copy
+        state["_frames"] = None
         return state
 
     # ---- items ---------------------------------------------------------------------------------------
@@ -202,78 +207,126 @@ class AugmentedDemoDataset(Dataset):
     def __getitem__(self, index: int) -> Any:
         return self.layout(self.canonical_item(index))
 
+    def __getitems__(self, indices: Sequence[int]) -> list[Any]:
+        """A batch's items, as `DataLoader` asks for them (with automatic batching): the same items as
+        `__getitem__` one by one, made together, so that their frames are rendered back to back and the
+        tensor work is a few whole-batch operations instead of many small ones between renders."""
+        return [self.layout(item) for item in self.canonical_items(indices)]
+
     def canonical_item(self, index: int) -> dict[str, Any]:
         """The item before the layout adapter (sample-stage transforms applied)."""
-        w = self.index.window(int(index))
-        ep = self.episodes[w.episode]
-        env = self._scene_env()
-        states = self._states(ep, w.obs_frames, index)
-        item: dict[str, Any] = {
-            "images": {cam: self._images(env, states, cam, w) for cam in self.cameras},
-            "obs": self._obs(ep, w.obs_frames, states, env),
-            "actions": torch.as_tensor(np.asarray(ep.actions)[w.action_steps], dtype=torch.float32),
-            "obs_is_pad": torch.as_tensor(w.obs_is_pad),
-            "action_is_pad": torch.as_tensor(w.action_is_pad),
-            "index": int(index),
-            "episode": ep.name,
-            "episode_index": w.episode,
-            "t": w.t,
-        }
-        if self.sample_transforms:  # their draws come from (seed, epoch, index)
-            item["generator"] = self.generator(index)
-        for t in self.sample_transforms:
-            item = t(item)
-        return item
+        return self.canonical_items([index])[0]
 
-    def _states(self, ep, frames: np.ndarray, index: int) -> np.ndarray:
+    def canonical_items(self, indices: Sequence[int]) -> list[dict[str, Any]]:
+        """The items `indices` before the layout adapter; each depends on its own index only."""
+        indices = [int(i) for i in indices]
+        windows = [self.index.window(i) for i in indices]
+        n, table, starts = len(indices), self._table(), self.index.starts
+        obs_rows = np.concatenate([starts[w.episode] + w.obs_frames for w in windows])
+        action_rows = torch.from_numpy(np.concatenate([starts[w.episode] + w.action_steps for w in windows]))
+        states = np.concatenate([self._states(w, i) for w, i in zip(windows, indices, strict=True)])
+        env = self._scene_env()
+        images = {cam: self._images(env, states, cam, obs_rows).unflatten(0, (n, -1)) for cam in self.cameras}
+        obs = {
+            k: v.unflatten(0, (n, -1)).unbind() for k, v in self._obs(table, obs_rows, states, env).items()
+        }
+        actions = table.actions[action_rows].unflatten(0, (n, -1)).unbind()
+        obs_is_pad = torch.from_numpy(np.stack([w.obs_is_pad for w in windows])).unbind()
+        action_is_pad = torch.from_numpy(np.stack([w.action_is_pad for w in windows])).unbind()
+        items = []
+        for b, (index, w) in enumerate(zip(indices, windows, strict=True)):
+            item: dict[str, Any] = {
+                "images": {cam: tv_tensors.Image(x[b]) for cam, x in images.items()},
+                "obs": {k: v[b] for k, v in obs.items()},
+                "actions": actions[b],
+                "obs_is_pad": obs_is_pad[b],
+                "action_is_pad": action_is_pad[b],
+                "index": index,
+                "episode": self.episodes[w.episode].name,
+                "episode_index": w.episode,
+                "t": w.t,
+            }
+            if self.sample_transforms:  # their draws come from (seed, epoch, index)
+                item["generator"] = self.generator(index)
+            for t in self.sample_transforms:
+                item = t(item)
+            items.append(item)
+        return items
+
+    def item_states(self, index: int) -> np.ndarray:
+        """The simulator states `[time, qpos, qvel]` that item `index`'s frames are rendered from: the
+        window's own, or the online counterfactual of them drawn for this (seed, epoch, index)."""
+        return self._states(self.index.window(int(index)), int(index))
+
+    def _table(self) -> _Table:
+        """Every episode's states, actions and obs keys, one after the other in the order of
+        `index.starts`, made once per process so that a batch only gathers rows."""
+        if self._table_cache is None:
+            self._table_cache = _Table.of(self.episodes, self.obs_keys)
+        return self._table_cache
+
+    def _states(self, w, index: int) -> np.ndarray:
         if not self.online:
-            return np.asarray(ep.states)[frames]
+            return self._table().states[self.index.starts[w.episode] + w.obs_frames]
         if not self._online_ready:
             for t in self.online:
                 t.prepare(self.episodes, env=self._scene_env())
             self._online_ready = True
-        states = np.asarray(ep.states)[frames]
+        states = None
         for t in self.online:
-            states = t.sample(ep.name, frames, seed=self.seed, epoch=self.epoch, index=int(index))
+            states = t.sample(
+                self.episodes[w.episode].name, w.obs_frames, seed=self.seed, epoch=self.epoch, index=index
+            )
         return states
 
-    def _images(self, env: TaskEnv, states: np.ndarray, camera: str, window) -> tv_tensors.Image:
+    def _images(self, env: TaskEnv, states: np.ndarray, camera: str, rows: np.ndarray) -> torch.Tensor:
+        """(frames, 3, H, W) float32 in [0, 1] of `camera` at `states` (rows of the frame cache, if on)."""
         if self.frames_path is not None:
-            rows = int(self.index.starts[window.episode]) + window.obs_frames
             unique, inverse = np.unique(rows, return_inverse=True)  # h5py reads increasing, distinct rows
             frames = open_readonly(str(self.frames_path))[f"frames/{camera}"][unique][inverse]
         else:
-            h, w = self.image_size
-            rendered = []
-            for state in states:
+            # Rendered into one reused buffer: the float copy below is the batch's only image allocation.
+            frames = self._frame_buffer(len(states))
+            for j, state in enumerate(states):
                 env.scene.set_pose_state(state)  # positions are all a render needs
-                rendered.append(env.scene.render(camera, h, w))
-            frames = np.stack(rendered)
-        pixels = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
-        return tv_tensors.Image(pixels)
+                env.scene.render(camera, *self.image_size, out=frames[j])
+        chw = torch.from_numpy(frames).permute(0, 3, 1, 2)
+        return chw.to(torch.float32, memory_format=torch.contiguous_format).div_(255.0)
 
-    def _obs(self, ep, frames: np.ndarray, states: np.ndarray, env: TaskEnv) -> dict[str, torch.Tensor]:
+    def _frame_buffer(self, frames: int) -> np.ndarray:
+        h, w = self.image_size
+        if self._frames is None or self._frames.shape[0] != frames:
+            self._frames = np.empty((frames, h, w, 3), np.uint8)
+        return self._frames
+
+    def _obs(
+        self, table: _Table, rows: np.ndarray, states: np.ndarray, env: TaskEnv
+    ) -> dict[str, torch.Tensor]:
+        picked = torch.from_numpy(rows)
         out = {}
         for k in self.obs_keys:
             if k == "object" and self.online:  # the objects are where the counterfactual put them
-                value = env.object_obs_of(states)
+                out[k] = torch.as_tensor(env.object_obs_of(states), dtype=torch.float32)
             else:
-                value = np.asarray(ep.obs[k])[frames]
-            out[k] = torch.as_tensor(value, dtype=torch.float32)
+                out[k] = table.obs[k][picked]  # a gather: a copy, which transforms may write into
         return out
 
 
-def _without_frames(episodes: EpisodeSet) -> EpisodeSet:
-    """The cache keeps states, not images: camera frames are rendered when items are drawn."""
-    import dataclasses
+class _Table(NamedTuple):
+    states: np.ndarray  # (steps, state_dim) float64, as the simulator takes them
+    actions: torch.Tensor  # (steps, action_dim) float32
+    obs: dict[str, torch.Tensor]  # key -> (steps, D) float32
 
-    light = [
-        dataclasses.replace(
-            e, obs={k: v for k, v in e.obs.items() if len(getattr(v, "shape", ())) < 3}, next_obs={}
+    @classmethod
+    def of(cls, episodes: EpisodeSet, obs_keys: Sequence[str]) -> _Table:
+        def column(parts) -> torch.Tensor:
+            return torch.as_tensor(np.concatenate([np.asarray(x) for x in parts]), dtype=torch.float32)
+
+        return cls(
+            np.concatenate([np.asarray(e.states, dtype=np.float64) for e in episodes]),
+            column(e.actions for e in episodes),
+            {k: column(e.obs[k] for e in episodes) for k in obs_keys},
         )
-        for e in episodes
-    ]
-    return EpisodeSet(light, episodes.meta)
 
 
 def _low_dim_keys(episodes: EpisodeSet) -> tuple[str, ...]:

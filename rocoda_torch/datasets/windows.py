@@ -32,6 +32,10 @@ class WindowIndex:
         self.lengths = list(lengths)
         self.obs_horizon, self.action_horizon = obs_horizon, action_horizon
         self.starts = np.concatenate(([0], np.cumsum(self.lengths)))
+        # Offsets of a window's steps from t; windows are these plus t, clamped (ufuncs, not np.clip,
+        # whose wrapper costs more than the arithmetic on a handful of steps).
+        self._obs_offsets = np.arange(1 - obs_horizon, 1)
+        self._action_offsets = np.arange(action_horizon)
 
     def __len__(self) -> int:
         return int(self.starts[-1])
@@ -44,14 +48,14 @@ class WindowIndex:
 
     def window(self, i: int) -> Window:
         e, t = self.locate(i)
-        T = self.lengths[e]
-        raw_obs = np.arange(t - self.obs_horizon + 1, t + 1)
-        raw_act = np.arange(t, t + self.action_horizon)
+        last = self.lengths[e] - 1
+        raw_obs = self._obs_offsets + t
+        raw_act = self._action_offsets + t
         return Window(
             episode=e,
             t=t,
-            obs_frames=np.clip(raw_obs, 0, T - 1),
+            obs_frames=np.maximum(raw_obs, 0),
             obs_is_pad=raw_obs < 0,
-            action_steps=np.clip(raw_act, 0, T - 1),
-            action_is_pad=raw_act > T - 1,
+            action_steps=np.minimum(raw_act, last),
+            action_is_pad=raw_act > last,
         )

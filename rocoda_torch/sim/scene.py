@@ -303,9 +303,11 @@ class Scene:
         *,
         depth: bool = False,
         segmentation: bool = False,
+        out: np.ndarray | None = None,
     ) -> np.ndarray:
         """RGB uint8 (H, W, 3) from a named camera; depth float32 (H, W) metres, or segmentation
-        int32 (H, W, 2) [object id, object type], when asked."""
+        int32 (H, W, 2) [object id, object type], when asked. `out`, a C-contiguous array of that shape
+        and dtype, receives the pixels instead of a new array (and is returned)."""
         if camera not in self.cameras:
             raise KeyError(f"unknown camera {camera!r}; cameras are {list(self.cameras)}")
         r = self.renderer(height, width)
@@ -316,7 +318,7 @@ class Scene:
         try:
             r.update_scene(self.data, camera=camera)
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
-            return r.render()
+            return r.render(out=out)
         finally:
             r.disable_depth_rendering()
             r.disable_segmentation_rendering()
