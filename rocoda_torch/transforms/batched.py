@@ -197,11 +197,11 @@ class BatchedResizeCrop(BatchedCameraTransform):
         return {**S.draw_crop_boxes(n, in_hw, out_hw, self.scale, self.ratio, generator), "size": out_hw}
 
     def apply_flat(self, frames: torch.Tensor, params: Mapping[str, Any]) -> torch.Tensor:
-        x1 = params["left"].to(frames.dtype)
-        y1 = params["top"].to(frames.dtype)
+        x1 = params["left"].to(frames.device, frames.dtype)
+        y1 = params["top"].to(frames.device, frames.dtype)
         # kornia's box corners are inclusive pixel positions.
-        x2 = x1 + params["width"].to(frames.dtype) - 1
-        y2 = y1 + params["height"].to(frames.dtype) - 1
+        x2 = x1 + params["width"].to(frames.device, frames.dtype) - 1
+        y2 = y1 + params["height"].to(frames.device, frames.dtype) - 1
         boxes = torch.stack(
             [
                 torch.stack([x1, y1], -1),

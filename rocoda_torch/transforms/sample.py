@@ -24,10 +24,12 @@ The ``draw_*`` helpers draw ``n`` parameter sets at once; the batched kornia pat
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torchvision.transforms.v2 import Transform
 from torchvision.transforms.v2 import functional as F
@@ -91,18 +93,23 @@ def draw_crop_boxes(
     relative to the output's, so ``ratio=(1, 1)`` resizes without distortion. A box that would not fit is
     shrunk with its aspect kept, so every draw succeeds and uses the same number of random numbers.
     """
+    # One draw of the four uniforms, then float64 arithmetic in numpy: the same formulas as tensor ops,
+    # at a fraction of their per-call cost for the n = 1 of a single item.
+    u = torch.rand(4, n, generator=generator, device=generator.device, dtype=torch.float64).cpu().numpy()
     height, width = in_hw
     out_aspect = out_hw[1] / out_hw[0]
-    area = height * width * _uniform(scale[0], scale[1], n, generator)
-    aspect = out_aspect * torch.exp(_uniform(math.log(ratio[0]), math.log(ratio[1]), n, generator))
-    w = torch.sqrt(area * aspect)
-    h = torch.sqrt(area / aspect)
-    shrink = torch.maximum(torch.maximum(w / width, h / height), torch.ones_like(w))
-    w = (w / shrink).round().clamp(1, width)
-    h = (h / shrink).round().clamp(1, height)
-    top = (_uniform(0.0, 1.0, n, generator) * (height - h + 1)).floor().clamp(max=height - h)
-    left = (_uniform(0.0, 1.0, n, generator) * (width - w + 1)).floor().clamp(max=width - w)
-    return {"top": top.long(), "left": left.long(), "height": h.long(), "width": w.long()}
+    area = height * width * (scale[0] + (scale[1] - scale[0]) * u[0])
+    log_lo, log_hi = math.log(ratio[0]), math.log(ratio[1])
+    aspect = out_aspect * np.exp(log_lo + (log_hi - log_lo) * u[1])
+    w = np.sqrt(area * aspect)
+    h = np.sqrt(area / aspect)
+    shrink = np.maximum(np.maximum(w / width, h / height), 1.0)
+    w = np.clip(np.round(w / shrink), 1, width)
+    h = np.clip(np.round(h / shrink), 1, height)
+    top = np.minimum(np.floor(u[2] * (height - h + 1)), height - h)
+    left = np.minimum(np.floor(u[3] * (width - w + 1)), width - w)
+    box = {"top": top, "left": left, "height": h, "width": w}
+    return {k: torch.from_numpy(v.astype(np.int64)).to(generator.device) for k, v in box.items()}
 
 
 JITTER_COMPONENTS = ("brightness", "contrast", "saturation", "hue")
@@ -314,14 +321,18 @@ class ResizeCrop(CameraTransform):
         return {**{k: int(v[0]) for k, v in box.items()}, "size": out_hw}
 
     def transform(self, inpt: torch.Tensor, params: dict[str, Any]) -> torch.Tensor:
+        out_h, out_w = params["size"]
+        # Antialiasing only acts when shrinking; enlarging a crop (the default, same-size output) is
+        # the same to ~1e-6 without it, at half the cost.
+        shrinks = params["height"] > out_h or params["width"] > out_w
         return F.resized_crop(
             inpt,
             params["top"],
             params["left"],
             params["height"],
             params["width"],
-            list(params["size"]),
-            antialias=self.antialias,
+            [out_h, out_w],
+            antialias=self.antialias and shrinks,
         )
 
 
@@ -495,12 +506,21 @@ class ProprioNoise(SampleTransform):
     def sample_params(self, item: Mapping[str, Any]) -> dict[str, Any]:
         generator = item_generator(item)
         obs = _obs_of(item)
+        keys = self.selected_keys(obs)
+        if not keys:
+            return {"noise": {}}
+        # One draw for every key (a few small tensor ops instead of a few per key), split into views.
+        floats = [obs[k].dtype for k in keys if obs[k].is_floating_point()]
+        dtype = functools.reduce(torch.promote_types, floats, torch.float32) if floats else torch.float32
+        sizes = [obs[k].numel() for k in keys]
+        flat = torch.randn(sum(sizes), generator=generator, device=generator.device, dtype=dtype)
+        if isinstance(self.std, float):
+            flat.mul_(self.std)
+        parts = flat.split(sizes)
         noise = {}
-        for key in self.selected_keys(obs):
-            value = obs[key]
-            dtype = value.dtype if value.is_floating_point() else torch.float32
-            draw = torch.randn(value.shape, generator=generator, device=generator.device, dtype=dtype)
-            noise[key] = draw * self.std_of(key)
+        for key, part in zip(keys, parts, strict=True):
+            part = part.view(obs[key].shape)
+            noise[key] = part if isinstance(self.std, float) else part * self.std_of(key)
         return {"noise": noise}
 
     def apply(self, item: Mapping[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
