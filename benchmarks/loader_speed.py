@@ -18,8 +18,9 @@ import h5py
 import mujoco
 import numpy as np
 import torch
+from _plot import bar_chart
 from _report import report, table
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, default_collate
 
 from rocoda_torch.datasets import AugmentedDemoDataset
 from rocoda_torch.sim.record import collect_expert_demos
@@ -27,6 +28,7 @@ from rocoda_torch.transforms import CausalResample, ProprioNoise, ResizeCrop
 
 SIZE = 84
 BATCH = 32
+REPEATS = 3
 
 
 class PreRendered(Dataset):
@@ -61,44 +63,90 @@ def children_rss_mb() -> list[float]:
     return out
 
 
-def throughput(ds: Dataset, workers: int, batches: int) -> tuple[float, list[float]]:
-    order = torch.Generator().manual_seed(0)
+def warmup_batches(workers: int) -> int:
+    """Batches not timed: each worker's first (it builds its scene) and what it prefetches meanwhile."""
+    return 1 + 2 * workers
+
+
+def throughput(ds: Dataset, workers: int, order: np.ndarray) -> tuple[float, list[float], float]:
+    """Samples/s over the items `order` names (the warm-up batches not timed), the workers' resident
+    memory, and the share of one core the main process used meanwhile (receiving batches from workers
+    costs it CPU that, on this 2-core machine, the workers then lack)."""
+    warm = warmup_batches(workers)
+    batches = len(order) // BATCH - warm
     loader = DataLoader(
-        ds,
-        batch_size=BATCH,
-        shuffle=True,
-        num_workers=workers,
-        generator=order,
-        persistent_workers=workers > 0,
+        ds, batch_size=BATCH, sampler=order.tolist(), num_workers=workers, persistent_workers=workers > 0
     )
     it = iter(loader)
-    next(it)  # warm up: workers start, build their scenes, fill the prefetch queue
+    for _ in range(warm):
+        next(it)
     rss = children_rss_mb()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for _ in range(batches):
         next(it)
-    rate = batches * BATCH / (time.perf_counter() - start)
+    wall = time.perf_counter() - start
+    main_cpu = (time.process_time() - cpu) / wall
     del it, loader
-    return rate, rss
+    return batches * BATCH / wall, rss, main_cpu
 
 
-def bare_renderer_fps(ds: AugmentedDemoDataset, frames: int) -> float:
-    env = ds._scene_env()
-    m, d = env.model, mujoco.MjData(env.model)
-    r = mujoco.Renderer(m, SIZE, SIZE)
-    states = np.concatenate([e.states for e in ds.episodes])
-    nq = m.nq
-    start = time.perf_counter()
-    for s in states[:frames]:
-        d.qpos[:] = s[1 : 1 + nq]
-        d.qvel[:] = s[1 + nq :]
-        mujoco.mj_forward(m, d)
-        r.update_scene(d, camera="agentview")
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        r.render()
-    fps = min(frames, len(states)) / (time.perf_counter() - start)
-    r.close()
-    return fps
+class BareRenderer:
+    """A bare `mujoco.Renderer` on the dataset's model, with its own MjData: the yardstick."""
+
+    def __init__(self, ds: AugmentedDemoDataset) -> None:
+        self.model = ds._scene_env().model
+        self.data = mujoco.MjData(self.model)
+        self.renderer = mujoco.Renderer(self.model, SIZE, SIZE)
+
+    def seconds(self, states: list[np.ndarray]) -> float:
+        m, d, r, nq = self.model, self.data, self.renderer, self.model.nq
+        start = time.perf_counter()
+        for s in states:
+            d.qpos[:] = s[1 : 1 + nq]
+            d.qvel[:] = s[1 + nq :]
+            mujoco.mj_forward(m, d)
+            r.update_scene(d, camera="agentview")
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+            r.render()
+        return time.perf_counter() - start
+
+
+def paired_batches(ds: AugmentedDemoDataset, batches: int, rng: np.random.Generator) -> dict[str, list]:
+    """Seconds per batch of bare rendering, of our 0-worker DataLoader, and of the same items made one
+    by one (`ds[i]` each, then collated), batch by batch on the same items (a frame's cost depends on what
+    is in view), in rotating order: this machine's speed drifts from second to second, so only times
+    taken side by side are compared."""
+    items = (batches + 1) * BATCH
+    order = np.concatenate([rng.permutation(len(ds)) for _ in range(-(-items // len(ds)))])[:items]
+    loader = iter(DataLoader(ds, batch_size=BATCH, sampler=order.tolist(), num_workers=0))
+    bare = BareRenderer(ds)
+    bare.seconds([ds.item_states(int(i))[-1] for i in order[:BATCH]])  # warm up both
+    next(loader)
+
+    def one_by_one(chosen: np.ndarray) -> float:
+        start = time.perf_counter()
+        default_collate([ds[int(i)] for i in chosen])
+        return time.perf_counter() - start
+
+    def ours() -> float:
+        start = time.perf_counter()
+        next(loader)
+        return time.perf_counter() - start
+
+    times: dict[str, list] = {"bare": [], "ours": [], "one_by_one": []}
+    for k in range(1, batches + 1):
+        chosen = order[k * BATCH : (k + 1) * BATCH]
+        states = [ds.item_states(int(i))[-1] for i in chosen]
+        runs = {
+            "bare": lambda s=states: bare.seconds(s),
+            "ours": ours,
+            "one_by_one": lambda c=chosen: one_by_one(c),
+        }
+        names = list(runs)
+        for name in names[k % 3 :] + names[: k % 3]:
+            times[name].append(runs[name]())
+    bare.renderer.close()
+    return times
 
 
 def main() -> None:
@@ -106,6 +154,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a run of under a minute")
     args = parser.parse_args()
     batches = 6 if args.quick else 30
+    rng = np.random.default_rng(0)
     demos, _ = collect_expert_demos("stack_three", 10, seed=0, cameras=())
     cache = tempfile.mkdtemp()
     plain = AugmentedDemoDataset(
@@ -132,35 +181,87 @@ def main() -> None:
             data[i] = env.scene.render("agentview", SIZE, SIZE)
     pre = PreRendered(frames_path, np.concatenate([np.asarray(e.actions) for e in plain.episodes]))
 
-    rows, results = [], {}
+    rows, results, main_cpu_of, chart = [], {}, {}, {}
     for name, ds in (
         ("on-the-fly rendering", plain),
         ("+ online CausalResample, crop, noise", augmented),
         ("pre-rendered frames (HDF5)", pre),
     ):
         for workers in (0, 1, 2):
-            rate, rss = throughput(ds, workers, batches)
+            items = (batches + warmup_batches(workers)) * BATCH
+            # Median of REPEATS runs on different items: single runs on this VM vary by a third.
+            runs = [throughput(ds, workers, rng.permutation(len(ds))[:items]) for _ in range(REPEATS)]
+            rate, rss, main_cpu = sorted(runs, key=lambda run: run[0])[REPEATS // 2]
             per_worker = f"{np.mean(rss):.0f}" if rss else "-"
-            rows.append([name, workers, f"{rate:,.0f}", f"{rate / max(workers, 1):,.0f}", per_worker])
+            rows.append(
+                [
+                    name,
+                    workers,
+                    f"{rate:,.0f}",
+                    f"{rate / max(workers, 1):,.0f}",
+                    per_worker,
+                    f"{100 * main_cpu:.0f} %" if workers else "-",
+                ]
+            )
+            chart.setdefault(name, []).append((f"{workers} workers" if workers != 1 else "1 worker", rate))
             if ds is plain:
                 results[f"samples_per_s_w{workers}"] = rate
-    # This machine's speed drifts from minute to minute: the ratio compares bare and ours measured in
-    # alternation, median of five rounds each, rather than two numbers taken minutes apart.
-    bares, ours = [], []
-    for _ in range(5):
-        bares.append(bare_renderer_fps(plain, 200 if args.quick else 600))
-        ours.append(throughput(plain, 0, 3 if args.quick else 8)[0])
-    bare = float(np.median(bares))
-    results["render_ratio_vs_bare"] = bare / float(np.median(ours))
+                main_cpu_of[workers] = main_cpu
+    times = paired_batches(plain, 20 if args.quick else 80, rng)
+    bare_s = np.array(times["bare"])
+    ratios = np.array(times["ours"]) / bare_s
+    one_by_one = float(np.median(np.array(times["one_by_one"]) / bare_s))
+    bare = BATCH / float(np.median(bare_s))
+    results["render_ratio_vs_bare"] = float(np.median(ratios))
+    results["scaling_w2_over_w1"] = results["samples_per_s_w2"] / results["samples_per_s_w1"]
+    where = f"{os.cpu_count()}-core machine, batch {BATCH}, one {SIZE}x{SIZE} camera"
+    bar_chart(
+        "loader_speed",
+        f"DataLoader samples/s by pipeline and num_workers ({where})",
+        list(chart.items()),
+        "/s",
+        "Regenerate with python benchmarks/loader_speed.py",
+    )
+    per_batch = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
+    bar_chart(
+        "loader_vs_bare",
+        f"Milliseconds per batch, the same items side by side, 0 workers (median of {len(bare_s)} batches)",
+        [
+            (
+                "rendering the batch's frames",
+                [
+                    ("bare mujoco.Renderer", per_batch["bare"]),
+                    ("DataLoader over the dataset", per_batch["ours"]),
+                    ("dataset[i] one by one", per_batch["one_by_one"]),
+                ],
+            )
+        ],
+        "ms",
+        f"{where}; regenerate with python benchmarks/loader_speed.py",
+    )
     body = (
         f"stack_three, 10 expert demos, one camera (agentview) rendered at {SIZE}x{SIZE} per item, action "
-        f"chunk 10, batch {BATCH}, shuffled; {batches} batches timed after the first. Machine: 2 cores, so 2 "
-        "workers compete with the main process. Bare: `mujoco.Renderer` on the same model and states in "
-        f"this process: {bare:,.0f} fps (median of 5 rounds, alternating with 0-worker rounds of ours).\n\n"
-        + table(["pipeline", "workers", "samples / s", "per worker", "RSS per worker (MB)"], rows)
-        + "\n\nbare renderer fps / on-the-fly samples per s (0 workers, medians of the alternating rounds): "
-        f"{results['render_ratio_vs_bare']:.2f}. Targets: >= 300 samples/s per worker, within 1.3x of bare "
-        "rendering, near-linear in workers."
+        f"chunk 10, batch {BATCH}, random items; {batches} batches timed after 1 + 2 per worker of "
+        f"warm-up, median of {REPEATS} runs. "
+        "Machine: 2 cores, so 2 workers compete with the main process. Bare: `mujoco.Renderer` on the same "
+        "model and states in "
+        f"this process, rendering the same items' frames: {bare:,.0f} fps (median over {len(bare_s)} "
+        "batches, each timed side by side with a 0-worker DataLoader batch of ours on those items).\n\n"
+        + "![samples/s by pipeline and workers](../images/loader_speed.png)\n\n"
+        + table(
+            ["pipeline", "workers", "samples / s", "per worker", "RSS per worker (MB)", "main process CPU"],
+            rows,
+        )
+        + "\n\nOur time per batch / bare rendering's on the same items (0 workers; median of the batches' "
+        f"ratios): {results['render_ratio_vs_bare']:.2f} (quartiles {np.percentile(ratios, 25):.2f}-"
+        f"{np.percentile(ratios, 75):.2f}); the same items made one by one (`ds[i]`, then "
+        f"`default_collate`): {one_by_one:.2f}; "
+        "2 workers / 1 worker: "
+        f"{results['scaling_w2_over_w1']:.2f}, while the main process, receiving the batches, used "
+        f"{100 * main_cpu_of[2]:.0f} % of a core of the 2 the workers run on. "
+        "Targets: >= 300 samples/s per worker, within 1.3x of bare "
+        "rendering, near-linear in workers.\n\n"
+        "![time per batch against bare rendering](../images/loader_vs_bare.png)"
     )
     report("loader_speed", "Dataset throughput", body, results, args.quick)
 
