@@ -8,6 +8,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from rocoda_torch.datasets import AugmentedDemoDataset
+from rocoda_torch.io import DatasetError
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.transforms import CausalResample, ColorJitter, ProprioNoise, ResizeCrop, SE3Retarget
 
@@ -197,11 +198,38 @@ def test_online_counterfactuals_move_objects_and_keep_the_arm(built):
     assert moved > 0
 
 
-def test_bad_keys_are_reported(demos, tmp_path):
+def test_bad_keys_are_reported_before_the_stages_run(demos, tmp_path, monkeypatch):
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("an episode stage ran before the arguments were checked")
+
+    monkeypatch.setattr(SE3Retarget, "generate", must_not_run)
+    kw = {"cache_dir": tmp_path, "progress": False}
     with pytest.raises(KeyError, match="cameras \\['sidecam'\\] are not in the scene"):
-        AugmentedDemoDataset(demos, [], cameras=["sidecam"], cache_dir=tmp_path, progress=False)
-    with pytest.raises(KeyError, match="obs keys \\['robot9_eef_pos'\\]"):
-        AugmentedDemoDataset(demos, [], obs_keys=["robot9_eef_pos"], cache_dir=tmp_path, progress=False)
+        AugmentedDemoDataset(demos, [SE3Retarget(2)], cameras=["sidecam"], **kw)
+    with pytest.raises(KeyError, match="episode 'demo_0' has no obs keys \\['robot9_eef_pos'\\]"):
+        AugmentedDemoDataset(demos, [SE3Retarget(2)], obs_keys=["robot9_eef_pos"], **kw)
+    with pytest.raises(ValueError, match="image_size must be a positive int"):
+        AugmentedDemoDataset(demos, [SE3Retarget(2)], image_size=(0, 84), **kw)
+
+
+def test_obs_keys_must_be_vectors_and_state_keys_among_them(demos, tmp_path):
+    import dataclasses
+
+    from rocoda_torch.episodes import EpisodeSet
+
+    first = demos[0]
+    framed = dataclasses.replace(first, obs={**first.obs, "agentview_image": np.zeros((len(first), 8, 8, 3))})
+    with_frames = EpisodeSet([framed, *list(demos)[1:]], demos.meta)
+    kw = {"cache_dir": tmp_path, "progress": False}
+    with pytest.raises(ValueError, match=r"obs key 'agentview_image' has shape \(\d+, 8, 8, 3\)"):
+        AugmentedDemoDataset(with_frames, [], obs_keys=["agentview_image"], **kw)
+    with pytest.raises(KeyError, match="state_keys \\['object_pose'\\] are not among the obs keys"):
+        AugmentedDemoDataset(demos, [], state_keys=["object_pose"], layout="lerobot", **kw)
+
+
+def test_a_missing_source_file_is_named(tmp_path):
+    with pytest.raises(DatasetError, match=r"nowhere\.hdf5"):
+        AugmentedDemoDataset(tmp_path / "nowhere.hdf5", [], cache_dir=tmp_path, progress=False)
 
 
 def test_frame_cache_serves_the_rendered_frames(demos, tmp_path):

@@ -63,20 +63,31 @@ class AugmentedDemoDataset(Dataset):
         self._frames: np.ndarray | None = None  # this process's render buffer
         self.seed = int(seed)
         self.epoch = 0
-        source_set = read_robomimic(source) if not isinstance(source, EpisodeSet) else source
+        if isinstance(source, EpisodeSet):
+            source_set, where = source, "the source episodes"
+        else:
+            source_set, where = read_robomimic(source), f"source {os.fspath(source)!r}"
+        if not len(source_set):
+            raise ValueError(f"{where} holds no episodes")
+        self.meta = source_set.meta
+        self.cameras = tuple(self.meta.cameras if cameras is None else cameras)
+        self.image_size = _image_size(image_size)
+        # What can be checked on the source is checked before the (long) episode stages run.
+        self._check_cameras()
+        if obs_keys is not None:
+            self._check_obs_keys(source_set, tuple(obs_keys), where)
         self.episodes, self.build_report = self._build(source_set, cache_dir, num_build_workers, progress)
-        meta = self.episodes.meta
-        self.meta = meta
-        self.cameras = tuple(meta.cameras if cameras is None else cameras)
-        self.image_size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        self.meta = self.episodes.meta
         self.obs_keys = tuple(obs_keys) if obs_keys is not None else _low_dim_keys(self.episodes)
-        self._check_keys()
+        self._check_obs_keys(self.episodes, self.obs_keys, f"the augmented episodes of {where}")
         self.index = WindowIndex([len(e) for e in self.episodes], obs_horizon, action_horizon)
         self.online = self.transforms.of_stage("online")
         self.sample_transforms = self.transforms.of_stage("sample")
         # The proprio "state" that layouts concatenate (LeRobot's observation.state, ACT's qpos): the
         # observation keys but the objects' poses, unless chosen; the canonical layout keeps every key.
         self.state_keys = tuple(state_keys) if state_keys is not None else self._state_keys()
+        if unknown := [k for k in self.state_keys if k not in self.obs_keys]:
+            raise KeyError(f"state_keys {unknown} are not among the obs keys {list(self.obs_keys)}")
         self.layout = make_layout(
             layout,
             cameras=self.cameras,
@@ -158,11 +169,23 @@ class AugmentedDemoDataset(Dataset):
                 tmp.unlink()
         return path
 
-    def _check_keys(self) -> None:
-        first = self.episodes[0]
-        missing = [k for k in self.obs_keys if k not in first.obs]
-        if missing:
-            raise KeyError(f"obs keys {missing} are not in the episodes; they have {sorted(first.obs)}")
+    @staticmethod
+    def _check_obs_keys(episodes: EpisodeSet, keys: tuple[str, ...], where: str) -> None:
+        """Every episode has every key, as one vector per step."""
+        for e in episodes:
+            missing = [k for k in keys if k not in e.obs]
+            if missing:
+                has = sorted(e.obs)
+                raise KeyError(f"{where}: episode {e.name!r} has no obs keys {missing}; it has {has}")
+            for k in keys:
+                shape = tuple(getattr(e.obs[k], "shape", ()))
+                if len(shape) != 2 or shape[0] != len(e):
+                    raise ValueError(
+                        f"{where}: episode {e.name!r} obs key {k!r} has shape {shape}; an obs key needs "
+                        f"one vector per step, ({len(e)}, D) (camera frames are rendered: use cameras=)"
+                    )
+
+    def _check_cameras(self) -> None:
         unknown = [c for c in self.cameras if c not in self._scene_cameras()]
         if unknown:
             raise KeyError(f"cameras {unknown} are not in the scene; it has {list(self._scene_cameras())}")
@@ -327,6 +350,13 @@ class _Table(NamedTuple):
             column(e.actions for e in episodes),
             {k: column(e.obs[k] for e in episodes) for k in obs_keys},
         )
+
+
+def _image_size(size: int | Sequence[int]) -> tuple[int, int]:
+    hw = (size, size) if isinstance(size, int) else tuple(int(v) for v in size)
+    if len(hw) != 2 or min(hw) < 1:
+        raise ValueError(f"image_size must be a positive int or (height, width), got {size!r}")
+    return hw  # type: ignore[return-value]
 
 
 def _low_dim_keys(episodes: EpisodeSet) -> tuple[str, ...]:
