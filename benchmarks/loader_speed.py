@@ -47,7 +47,9 @@ class PreRendered(Dataset):
         return {"image": img[None], "actions": torch.as_tensor(self.actions[i], dtype=torch.float32)}
 
 
-def children_rss_mb() -> list[float]:
+def children_memory_mb() -> list[tuple[float, float]]:
+    """(RSS, USS) in MB of each child process: USS (private pages) is what a worker adds; RSS also
+    counts the libraries and copy-on-write pages it shares with the main process and other workers."""
     me = os.getpid()
     out = []
     for pid in os.listdir("/proc"):
@@ -55,11 +57,18 @@ def children_rss_mb() -> list[float]:
             continue
         try:
             status = Path(f"/proc/{pid}/status").read_text()
+            rollup = Path(f"/proc/{pid}/smaps_rollup").read_text()
         except OSError:
             continue
         fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
-        if int(fields.get("PPid", "0").strip()) == me and "VmRSS" in fields:
-            out.append(int(fields["VmRSS"].split()[0]) / 1024)
+        if int(fields.get("PPid", "0").strip()) != me or "VmRSS" not in fields:
+            continue
+        kb = {
+            k: int(v.split()[0]) for k, v in (ln.split(":", 1) for ln in rollup.splitlines()[1:] if ":" in ln)
+        }
+        out.append(
+            (int(fields["VmRSS"].split()[0]) / 1024, (kb["Private_Clean"] + kb["Private_Dirty"]) / 1024)
+        )
     return out
 
 
@@ -80,7 +89,7 @@ def throughput(ds: Dataset, workers: int, order: np.ndarray) -> tuple[float, lis
     it = iter(loader)
     for _ in range(warm):
         next(it)
-    rss = children_rss_mb()
+    rss = children_memory_mb()
     start, cpu = time.perf_counter(), time.process_time()
     for _ in range(batches):
         next(it)
@@ -192,14 +201,16 @@ def main() -> None:
             # Median of REPEATS runs on different items: single runs on this VM vary by a third.
             runs = [throughput(ds, workers, rng.permutation(len(ds))[:items]) for _ in range(REPEATS)]
             rate, rss, main_cpu = sorted(runs, key=lambda run: run[0])[REPEATS // 2]
-            per_worker = f"{np.mean(rss):.0f}" if rss else "-"
+            memory = "-"
+            if rss:
+                memory = f"{np.mean([r for r, _ in rss]):.0f} / {np.mean([u for _, u in rss]):.0f}"
             rows.append(
                 [
                     name,
                     workers,
                     f"{rate:,.0f}",
                     f"{rate / max(workers, 1):,.0f}",
-                    per_worker,
+                    memory,
                     f"{100 * main_cpu:.0f} %" if workers else "-",
                 ]
             )
@@ -249,7 +260,14 @@ def main() -> None:
         "batches, each timed side by side with a 0-worker DataLoader batch of ours on those items).\n\n"
         + "![samples/s by pipeline and workers](../images/loader_speed.png)\n\n"
         + table(
-            ["pipeline", "workers", "samples / s", "per worker", "RSS per worker (MB)", "main process CPU"],
+            [
+                "pipeline",
+                "workers",
+                "samples / s",
+                "per worker",
+                "RSS / USS per worker (MB)",
+                "main process CPU",
+            ],
             rows,
         )
         + "\n\nOur time per batch / bare rendering's on the same items (0 workers; median of the batches' "
