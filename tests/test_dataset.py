@@ -295,3 +295,15 @@ def test_a_batch_made_together_equals_its_items_made_one_by_one(built):
             for name in item[group]:
                 assert torch.equal(item[group][name], alone[group][name]), (index, group, name)
         assert (item["index"], item["episode"], item["t"]) == (alone["index"], alone["episode"], alone["t"])
+
+
+def test_spawned_workers_build_their_own_scene_and_give_the_same_batch(built):
+    ds, _ = built
+    order = [0, 7, 40, len(ds) - 1]
+    subset = torch.utils.data.Subset(ds, order)
+    here = next(iter(DataLoader(subset, batch_size=4, num_workers=0)))
+    loader = DataLoader(subset, batch_size=4, num_workers=1, multiprocessing_context="spawn")
+    spawned = next(iter(loader))
+    assert torch.equal(here["images"]["agentview"], spawned["images"]["agentview"])
+    assert torch.equal(here["obs"]["object"], spawned["obs"]["object"])  # the online draws agree too
+    assert torch.equal(here["actions"], spawned["actions"])
