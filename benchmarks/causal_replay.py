@@ -12,6 +12,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import argparse
 
 import numpy as np
+from _plot import bar_chart
 from _report import report, table
 
 from rocoda_torch.sim.record import collect_expert_demos
@@ -80,6 +81,24 @@ def main() -> None:
         + "\n\nTarget: the inferred graphs keep >= 90 % of the source rate; the wrong spec is caught in "
         "phase 0."
     )
+    bar_chart(
+        "causal_replay",
+        f"Counterfactual replay: share of {n_good} episodes whose phase replay still achieves the subtask",
+        [
+            (
+                f"phase {k}: {SUBTASK_OF_PHASE[k]}",
+                [
+                    ("source (nothing resampled)", 100 * source_rates[k]),
+                    ("inferred graphs", 100 * good_rates[k]),
+                    ("wrong spec (green independent)", 100 * bad_rates[k]),
+                ],
+            )
+            for k in SUBTASK_OF_PHASE
+        ],
+        "%",
+        "stack_three; regenerate with python benchmarks/causal_replay.py",
+    )
+    body += "\n\n![replay success by phase and spec](../images/causal_replay.png)"
     good_min = min(good_rates[k] / max(source_rates[k], 1e-9) for k in SUBTASK_OF_PHASE)
     report(
         "causal_replay",

@@ -14,6 +14,7 @@ from collections import Counter
 
 import mujoco
 import numpy as np
+from _plot import bar_chart
 from _report import pin_to_one_core, report, table
 
 from rocoda_torch.sim.record import collect_expert_demos
@@ -44,7 +45,7 @@ def main() -> None:
     pinned = pin_to_one_core()
     attempts = 10 if args.quick else 50
     tasks = ["stack_three"] if args.quick else sorted(TASKS)
-    rows, results = [], {}
+    rows, results, chart = [], {}, {"rate": [], "speed": []}
     for name in tasks:
         demos, _ = collect_expert_demos(name, 10, seed=0, cameras=())
         se3 = SE3Retarget(attempts, mode="attempts")
@@ -68,6 +69,8 @@ def main() -> None:
                 "; ".join(f"{c} x{n}" for c, n in causes.most_common()) or "-",
             ]
         )
+        chart["rate"].append((name, 100 * wins / attempts))
+        chart["speed"].append((name, attempts / elapsed))
         if name == "stack_three":
             results["trials_per_s"] = attempts / elapsed
             results["physics_ratio_vs_bare"] = elapsed / bare
@@ -87,6 +90,18 @@ def main() -> None:
         "succeeded in 93 % of 30 attempts at 2.4 s per attempted trial without cameras (shared machine "
         "notes); MimicGen users report 20-30 % success on hard tasks as normal."
     )
+    mimicgen = "NVIDIA MimicGen, robosuite Stack"
+    bar_chart(
+        "se3_speed",
+        f"SE3Retarget: {attempts} attempted trials per task, 10 source demos, one core, no rendering",
+        [
+            ("success rate", [*chart["rate"], (mimicgen, 93.0)]),
+            ("attempted trials per second", [*chart["speed"], (mimicgen, 1 / 2.4)]),
+        ],
+        ["%", "/s"],
+        "Regenerate with python benchmarks/se3_speed.py",
+    )
+    body += "\n\n![success rate and trials per second by task](../images/se3_speed.png)"
     report("se3_speed", "SE3Retarget generation", body, results, args.quick)
 
 
