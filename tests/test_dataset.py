@@ -285,6 +285,7 @@ def test_a_batch_made_together_equals_its_items_made_one_by_one(built):
     ds, _ = built
     indices = [5, 3, 5, len(ds) - 1, 40]  # repeats and an episode edge included
     together = ds.__getitems__(indices)
+    assert ds.__getitems__([]) == []
     for index, item in zip(indices, together, strict=True):
         alone = ds[index]
         assert item.keys() == alone.keys()

@@ -243,6 +243,8 @@ class AugmentedDemoDataset(Dataset):
     def canonical_items(self, indices: Sequence[int]) -> list[dict[str, Any]]:
         """The items `indices` before the layout adapter; each depends on its own index only."""
         indices = [int(i) for i in indices]
+        if not indices:
+            return []
         windows = [self.index.window(i) for i in indices]
         n, table, starts = len(indices), self._table(), self.index.starts
         obs_rows = np.concatenate([starts[w.episode] + w.obs_frames for w in windows])
