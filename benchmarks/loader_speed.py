@@ -24,7 +24,14 @@ from torch.utils.data import DataLoader, Dataset, default_collate
 
 from rocoda_torch.datasets import AugmentedDemoDataset
 from rocoda_torch.sim.record import collect_expert_demos
-from rocoda_torch.transforms import CausalResample, ProprioNoise, ResizeCrop
+from rocoda_torch.transforms import (
+    CausalResample,
+    ChannelPermutation,
+    ColorJitter,
+    GaussianBlur,
+    ProprioNoise,
+    ResizeCrop,
+)
 
 SIZE = 84
 BATCH = 32
@@ -158,6 +165,40 @@ def paired_batches(ds: AugmentedDemoDataset, batches: int, rng: np.random.Genera
     return times
 
 
+def transform_costs(ds: AugmentedDemoDataset, repeats: int) -> list[list[str]]:
+    """Microseconds per item of each sample-stage transform on the dataset's items (here: one 84x84
+    camera, one frame), with one torch thread as in a DataLoader worker (torch sets that there; on
+    tensors this small a second thread only adds its wake-up time)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _transform_costs(ds, repeats)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _transform_costs(ds: AugmentedDemoDataset, repeats: int) -> list[list[str]]:
+    items = [ds.canonical_item(i) for i in range(0, len(ds), max(1, len(ds) // 16))][:16]
+    rows = []
+    for label, t in (
+        ("ResizeCrop() (scale 0.85-1)", ResizeCrop()),
+        ("ColorJitter(0.3, 0.3, 0.3, hue=0.05)", ColorJitter(0.3, 0.3, 0.3, 0.05)),
+        ("ColorJitter(0.3, 0.3, 0.3), no hue", ColorJitter(0.3, 0.3, 0.3, 0.0)),
+        ("GaussianBlur() (5x5, sigma 0.1-2)", GaussianBlur()),
+        ("ChannelPermutation()", ChannelPermutation()),
+        ("ProprioNoise(0.01)", ProprioNoise(0.01)),
+    ):
+        for k, item in enumerate(items):
+            item["generator"] = torch.Generator().manual_seed(k)
+        t(items[0])
+        start = time.perf_counter()
+        for _ in range(repeats):
+            for item in items:
+                t(item)
+        rows.append([label, f"{(time.perf_counter() - start) / (repeats * len(items)) * 1e6:,.0f}"])
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="a run of under a minute")
@@ -250,6 +291,7 @@ def main() -> None:
         "ms",
         f"{where}; regenerate with python benchmarks/loader_speed.py",
     )
+    costs = transform_costs(plain, 5 if args.quick else 30)
     body = (
         f"stack_three, 10 expert demos, one camera (agentview) rendered at {SIZE}x{SIZE} per item, action "
         f"chunk 10, batch {BATCH}, random items; {batches} batches timed after 1 + 2 per worker of "
@@ -279,7 +321,13 @@ def main() -> None:
         f"{100 * main_cpu_of[2]:.0f} % of a core of the 2 the workers run on. "
         "Targets: >= 300 samples/s per worker, within 1.3x of bare "
         "rendering, near-linear in workers.\n\n"
-        "![time per batch against bare rendering](../images/loader_vs_bare.png)"
+        "![time per batch against bare rendering](../images/loader_vs_bare.png)\n\n"
+        "Sample-stage transforms, per item (the same items, one frame of one camera, one process and one "
+        "torch thread, as in a worker; an item "
+        f"of the on-the-fly pipeline above takes ~{1e6 / results['samples_per_s_w0']:,.0f} µs):\n\n"
+        + table(["transform", "µs per item"], costs)
+        + "\n\nThe batched kornia versions (`rocoda_torch.transforms.batched`) apply the same transforms "
+        "after collation, on a GPU where there is one."
     )
     report("loader_speed", "Dataset throughput", body, results, args.quick)
 

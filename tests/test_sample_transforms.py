@@ -24,6 +24,7 @@ from rocoda_torch.transforms.sample import (
     GaussianBlur,
     ProprioNoise,
     ResizeCrop,
+    shift_hue,
 )
 
 T_OBS, H, W = 3, 32, 32
@@ -441,3 +442,22 @@ def test_to_batched_keeps_settings():
     out = crop(make_batch(), gen(0))
     assert out["images"]["wrist"].shape == (6, T_OBS, 3, 16, 16)
     assert out["images"]["agentview"].shape == (6, T_OBS, 3, H, W)
+
+
+def test_shift_hue_is_torchvisions_adjust_hue():
+    from torchvision.transforms.v2 import functional as F
+
+    x = torch.rand(4, 3, 16, 16, generator=gen(3))
+    x[0, :, :4] = 0.5  # grey: no hue
+    x[0, :, 4:8] = 0.0  # black
+    x[1, 0, :8] = x[1, 1, :8]  # red and green tie for the maximum
+    x[2] = (x[2] * 4).round() / 4  # many ties
+    x[3, :, :, :5] = 1.0  # white
+    for factor in (-0.5, -0.31, -0.05, 0.0, 0.013, 0.2, 0.5):
+        assert torch.allclose(shift_hue(x, factor), F.adjust_hue(x, factor), atol=1e-5), factor
+    image = tv_tensors.Image(x)
+    assert isinstance(shift_hue(image, 0.1), tv_tensors.Image)
+    as_bytes = (x * 255).round().to(torch.uint8)  # other dtypes are torchvision's own
+    assert torch.equal(shift_hue(as_bytes, 0.1), F.adjust_hue(as_bytes, 0.1))
+    with pytest.raises(ValueError, match="hue factor must be in"):
+        shift_hue(x, 0.6)

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torchvision import tv_tensors
 from torchvision.transforms.v2 import Transform
 from torchvision.transforms.v2 import functional as F
 
@@ -336,6 +337,33 @@ class ResizeCrop(CameraTransform):
         )
 
 
+def shift_hue(image: torch.Tensor, factor: float) -> torch.Tensor:
+    """torchvision's ``adjust_hue`` (hue turned by ``factor`` of a turn in HSV, saturation and value
+    kept), for float RGB in [0, 1] in a third of the tensor operations; other dtypes go to torchvision.
+
+    With value = max, chroma = max - min and hue h as torchvision computes it, the shifted pixel's channel
+    c is ``max - chroma * clamp(min(k, 4 - k), 0, 1)``, ``k = (n_c + 6 (h + factor)) mod 6`` with
+    ``n = 5, 3, 1`` for r, g, b: the HSV -> RGB sectors in closed form, equal up to float rounding.
+    """
+    if not image.is_floating_point() or image.shape[-3] != 3:
+        return F.adjust_hue(image, factor)
+    if not -0.5 <= factor <= 0.5:
+        raise ValueError(f"hue factor must be in [-0.5, 0.5], got {factor}")
+    plain = image.as_subclass(torch.Tensor)  # no tv_tensor dispatch on every op below
+    maxc = plain.amax(dim=-3, keepdim=True)
+    chroma = maxc - plain.amin(dim=-3, keepdim=True)
+    scaled = (maxc - plain) / torch.where(chroma > 0, chroma, torch.ones_like(chroma))
+    rc, gc, bc = scaled.unbind(-3)
+    r, g = plain[..., 0, :, :], plain[..., 1, :, :]
+    m = maxc.squeeze(-3)
+    sector = torch.where(m == r, bc - gc, torch.where(m == g, 2.0 + rc - bc, 4.0 + gc - rc))
+    turns = torch.remainder(torch.fmod(sector / 6.0 + 1.0, 1.0) + factor, 1.0)
+    offsets = torch.tensor([5.0, 3.0, 1.0], dtype=plain.dtype, device=plain.device).view(3, 1, 1)
+    k = torch.remainder(offsets + 6.0 * turns.unsqueeze(-3), 6.0)
+    out = maxc - chroma * torch.minimum(k, 4.0 - k).clamp_(0.0, 1.0)
+    return out if type(image) is torch.Tensor else tv_tensors.wrap(out, like=image)
+
+
 class ColorJitter(CameraTransform):
     """Random brightness, contrast, saturation and hue, applied in a random order (torchvision's formulas).
 
@@ -402,7 +430,7 @@ class ColorJitter(CameraTransform):
         return params
 
     def transform(self, inpt: torch.Tensor, params: dict[str, Any]) -> torch.Tensor:
-        adjust = (F.adjust_brightness, F.adjust_contrast, F.adjust_saturation, F.adjust_hue)
+        adjust = (F.adjust_brightness, F.adjust_contrast, F.adjust_saturation, shift_hue)
         out = inpt
         for index in params["order"]:
             factor = params[JITTER_COMPONENTS[index]]
