@@ -21,6 +21,7 @@ import torch
 from _plot import bar_chart
 from _report import report, table
 from torch.utils.data import DataLoader, Dataset, default_collate
+from torchvision.transforms.v2 import functional as F
 
 from rocoda_torch.datasets import AugmentedDemoDataset
 from rocoda_torch.sim.record import collect_expert_demos
@@ -32,6 +33,7 @@ from rocoda_torch.transforms import (
     ProprioNoise,
     ResizeCrop,
 )
+from rocoda_torch.transforms.sample import shift_hue
 
 SIZE = 84
 BATCH = 32
@@ -196,6 +198,18 @@ def _transform_costs(ds: AugmentedDemoDataset, repeats: int) -> list[list[str]]:
             for item in items:
                 t(item)
         rows.append([label, f"{(time.perf_counter() - start) / (repeats * len(items)) * 1e6:,.0f}"])
+    # The hue step alone, ours beside torchvision's adjust_hue, on the same frames.
+    frames = [item["images"][ds.cameras[0]] for item in items]
+    for label, hue in (
+        ("hue step: shift_hue (ours)", shift_hue),
+        ("hue step: torchvision adjust_hue", F.adjust_hue),
+    ):
+        hue(frames[0], 0.03)
+        start = time.perf_counter()
+        for _ in range(repeats):
+            for frame in frames:
+                hue(frame, 0.03)
+        rows.append([label, f"{(time.perf_counter() - start) / (repeats * len(frames)) * 1e6:,.0f}"])
     return rows
 
 
