@@ -77,7 +77,10 @@ class AugmentedDemoDataset(Dataset):
         if obs_keys is not None:
             self._check_obs_keys(source_set, tuple(obs_keys), where)
         self.episodes, self.build_report = self._build(source_set, cache_dir, num_build_workers, progress)
-        self.meta = self.episodes.meta
+        built = self.episodes.meta
+        if (built.env_args, built.action_space.kind) != (self.meta.env_args, self.meta.action_space.kind):
+            self._env = None  # a stage changed what the scene is built from (SE3Retarget's action_kind)
+        self.meta = built
         self.obs_keys = tuple(obs_keys) if obs_keys is not None else _low_dim_keys(self.episodes)
         self._check_obs_keys(self.episodes, self.obs_keys, f"the augmented episodes of {where}")
         self.index = WindowIndex([len(e) for e in self.episodes], obs_horizon, action_horizon)

@@ -539,7 +539,7 @@ class ProprioNoise(SampleTransform):
             return {"noise": {}}
         # One draw for every key (a few small tensor ops instead of a few per key), split into views.
         floats = [obs[k].dtype for k in keys if obs[k].is_floating_point()]
-        dtype = functools.reduce(torch.promote_types, floats, torch.float32) if floats else torch.float32
+        dtype = functools.reduce(torch.promote_types, floats, torch.float32)
         sizes = [obs[k].numel() for k in keys]
         flat = torch.randn(sum(sizes), generator=generator, device=generator.device, dtype=dtype)
         if isinstance(self.std, float):
