@@ -13,8 +13,8 @@ import time
 import numpy as np
 from _report import report, table
 
-from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.record import record_expert
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import TASKS, make_task
 
 

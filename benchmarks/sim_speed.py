@@ -15,8 +15,8 @@ import mujoco
 import numpy as np
 from _report import pin_to_one_core, report, table
 
-from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.record import record_expert
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import TASKS, make_task
 
 

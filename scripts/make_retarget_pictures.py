@@ -18,9 +18,9 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from rocoda_torch.pictures import label
-from rocoda_torch.sim.env import TaskEnv
+from rocoda_torch.sim.boundary import make_env
 from rocoda_torch.sim.record import collect_expert_demos
-from rocoda_torch.sim.tasks import task_from_env_args
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.transforms.se3_retarget import SE3Retarget
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "images"
@@ -60,7 +60,7 @@ def main() -> None:
     for task in ("stack_three", "pick_place", "transport"):
         demos, _ = collect_expert_demos(task, 10, seed=0, cameras=())
         generated, _ = SE3Retarget(args.count).generate(demos, seed=0)
-        env = TaskEnv(task_from_env_args(demos.meta.env_args))
+        env = make_env(demos)
         tiles = [tile(env, demos[0], "agentview", args.size, "source demo_0")]
         for ep in generated:
             src = ep.provenance.params["segments"][0]["source"]

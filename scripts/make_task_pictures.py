@@ -15,8 +15,8 @@ import numpy as np
 from PIL import Image
 
 from rocoda_torch.pictures import label
-from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.record import record_expert
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import TASKS, make_task
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "images"

@@ -7,9 +7,9 @@ import pytest
 
 from rocoda_torch.causal.phases import debounce, gripper_phases, segment
 from rocoda_torch.causal.validate import CounterfactualValidator
-from rocoda_torch.sim.env import TaskEnv
+from rocoda_torch.sim.boundary import make_env
 from rocoda_torch.sim.record import collect_expert_demos
-from rocoda_torch.sim.tasks import task_from_env_args
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.transforms import CausalResample
 
 P = frozenset
@@ -142,7 +142,7 @@ def _finger_joints(env, ctrl):
 def test_every_counterfactual_validates_and_keeps_the_arm_bit_identical(stack, stack_cf):
     out, stats = stack_cf
     assert len(out) == 2 * len(stack)
-    env = TaskEnv(task_from_env_args(stack.meta.env_args))
+    env = make_env(stack)
     validator = CounterfactualValidator(env.scene)
     index = {e.name: i for i, e in enumerate(env.scene.entities)}
     arm_cols = _arm_columns(env)
@@ -198,7 +198,7 @@ def _subtask_kept(env, source, states, k, table) -> bool:
 
 
 def test_bad_spec_breaks_the_subtask_and_the_right_one_keeps_it(stack, stack_cr):
-    env = TaskEnv(task_from_env_args(stack.meta.env_args))
+    env = make_env(stack)
     table = stack_cr.phase_table
     # The source itself, replayed, achieves every subtask (deterministic physics).
     for src in stack:
@@ -246,7 +246,7 @@ def test_online_windows_are_seeded_validated_and_coherent(stack):
     assert np.array_equal(w1, w2)
     draws = [a.sample("demo_2", frames, seed=0, epoch=e, index=9) for e in range(6)]
     assert any(not np.array_equal(draws[0], d) for d in draws[1:])
-    env = TaskEnv(task_from_env_args(stack.meta.env_args))
+    env = make_env(stack)
     red = env.scene.object_qpos_slice("cube_red")
     for w in draws:
         path = w[:, 1 + red.start : 1 + red.start + 3]

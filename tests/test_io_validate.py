@@ -69,6 +69,14 @@ def delete(key: str) -> Mutation:
     return mutate
 
 
+def regroup(key: str) -> Mutation:
+    def mutate(f: h5py.File) -> None:
+        del f[key]
+        f.create_group(key)
+
+    return mutate
+
+
 # (case id, mutation, HDF5 location in the message, words the message must contain)
 CASES = [
     (
@@ -78,8 +86,8 @@ CASES = [
         "expected a dataset named 'actions'",
     ),
     (
-        "missing_states",
-        delete("data/demo_0/states"),
+        "states_a_group",
+        regroup("data/demo_0/states"),
         "data/demo_0/states",
         "expected a dataset named 'states'",
     ),

@@ -11,9 +11,9 @@ from rocoda_torch.geometry import invert
 from rocoda_torch.io.robomimic import read_robomimic, write_robomimic
 from rocoda_torch.retarget.poses import CUBE, interpolate, pose_distance, symmetric_transform, transform_path
 from rocoda_torch.retarget.sources import load_sources
-from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.expert import top_down
 from rocoda_torch.sim.record import collect_expert_demos, replay_actions
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import make_task
 from rocoda_torch.transforms.se3_retarget import SE3Retarget
 

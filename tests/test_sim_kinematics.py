@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import rocoda_torch  # noqa: F401
-from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.kinematics import ArmKinematics
 from rocoda_torch.sim.panda import JOINT_LIMITS, READY_Q
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import make_task
 
 LO, HI = np.array(JOINT_LIMITS).T
@@ -22,7 +22,7 @@ def env():
 @pytest.mark.parametrize("arm", ["robot0", "robot1"])
 def test_fk_matches_mujoco_site_in_world(env, arm):
     scene, ctrl = env.scene, env.controllers[arm]
-    kin = ArmKinematics(scene.body_pose_matrix(scene.arm_names[arm].base))
+    kin = ArmKinematics(scene.model, scene.arm_specs[arm])
     rng = np.random.default_rng(0)
     qs = rng.uniform(0.9 * LO, 0.9 * HI, size=(10, 7))
     fk = kin.fk(qs)
@@ -32,8 +32,13 @@ def test_fk_matches_mujoco_site_in_world(env, arm):
         assert np.allclose(T, ctrl.eef_pose(), atol=1e-6)
 
 
+def _panda_kinematics():
+    env = TaskEnv(make_task("stack_three"))
+    return ArmKinematics(env.scene.model, env.scene.arm_specs["robot0"])
+
+
 def test_ik_reaches_reachable_goals_and_is_seeded():
-    kin = ArmKinematics()
+    kin = _panda_kinematics()
     rng = np.random.default_rng(1)
     qs = rng.uniform(0.8 * LO, 0.8 * HI, size=(64, 7))
     goals = kin.fk(qs)
@@ -47,7 +52,7 @@ def test_ik_reaches_reachable_goals_and_is_seeded():
 
 
 def test_ik_along_a_path_stays_on_one_branch():
-    kin = ArmKinematics()
+    kin = _panda_kinematics()
     q_path = np.array(READY_Q) + np.linspace(0, 1, 30)[:, None] * np.array(
         [0.4, 0.2, -0.3, 0.3, 0.2, -0.2, 0.5]
     )

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
-from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.expert import top_down
 from rocoda_torch.sim.mjcf import TABLE_TOP
 from rocoda_torch.sim.record import episode_rng, record_expert, replay_actions
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import make_task
 from rocoda_torch.sim.tasks.stack_three import HALF
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
-from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.mjcf import TABLE_TOP
 from rocoda_torch.sim.record import episode_rng, record_expert
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks.pick_place import (
     BASKET_INNER_HALF,
     BASKET_POS,

@@ -7,8 +7,8 @@ import pytest
 
 import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 from rocoda_torch.sim.controller import POS_SCALE
-from rocoda_torch.sim.env import TaskEnv
 from rocoda_torch.sim.record import record_expert
+from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks.transport import Transport
 
 SEEDS = (0, 1, 2)  # attempt indices of run seed 0

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from ..episodes import DatagenInfo, Episode, Provenance
-from ..sim.env import TaskEnv
+from ..sim.task_env import TaskEnv
 from .phases import PhaseTable
 from .resample import Counterfactual
 
@@ -26,9 +26,11 @@ def counterfactual_episode(
 ) -> Episode:
     states = cf.states
     # Only object entries differ from the source (the arms are bit-identical), so the arm observations are
-    # the source's and the object ones are recomputed from the new states.
-    obs = {k: np.asarray(v) for k, v in source.obs.items() if np.ndim(v) < 3 and k != "object"}
-    obs["object"] = env.object_obs_of(states)
+    # the source's and the object ones are recomputed from the new states; recorded keys the simulator
+    # cannot recompute are left out rather than kept stale.
+    stale = set(env.stale_obs_keys())
+    obs = {k: np.asarray(v) for k, v in source.obs.items() if np.ndim(v) < 3 and k not in stale}
+    obs.update(env.object_observations_of(states))
     objects = env.object_poses_of(states)
     dg = source.datagen
     datagen = DatagenInfo(

@@ -25,8 +25,9 @@ from ..episodes import EpisodeSet
 from ..io.h5cache import open_readonly
 from ..io.robomimic import read_robomimic
 from ..progress import Progress
-from ..sim.env import TaskEnv
-from ..sim.tasks import task_from_env_args
+from ..sim.boundary import SimOptions, make_env
+from ..sim.env import ControlledEnv
+from ..sim.tasks import is_builtin
 from ..transforms.compose import Compose
 from .cache import EpisodeCache, cache_key, fingerprint
 from .layouts import make_layout
@@ -53,11 +54,25 @@ class AugmentedDemoDataset(Dataset):
         cache_dir: str | os.PathLike | None = None,
         num_build_workers: int = 0,
         frame_cache: bool = False,
+        frames: str = "auto",
+        recorded_frames_flipped: bool | None = None,
+        sim: SimOptions | None = None,
         progress: bool = True,
     ) -> None:
+        """`frames`: 'recorded' serves the file's own `obs/<camera>_image` frames (no simulator is built:
+        files without a model work, real-robot ones too), 'render' renders every frame from its state,
+        'auto' serves recorded frames when nothing changes states (no episode or online stage) and every
+        camera was recorded, and renders otherwise. `recorded_frames_flipped`: whether the recorded frames
+        are upside down (robosuite's raw frames are; robomimic's processed ones are upright); None detects
+        it against a render where the file has a model, and takes them as upright where it has none.
+        `sim`: how to build the simulator of a recorded dataset (asset roots, overrides of the arms and
+        objects robosuite's naming would find)."""
+        if frames not in ("auto", "recorded", "render"):
+            raise ValueError(f"frames must be 'auto', 'recorded' or 'render', got {frames!r}")
+        self.sim = sim
         self.transforms = transforms if isinstance(transforms, Compose) else Compose(list(transforms or []))
         self._pid: int | None = None  # the process that owns the simulator below
-        self._env: TaskEnv | None = None
+        self._env: ControlledEnv | None = None
         self._online_ready = False
         self._table_cache: _Table | None = None
         self._frames: np.ndarray | None = None  # this process's render buffer
@@ -70,10 +85,16 @@ class AugmentedDemoDataset(Dataset):
         if not len(source_set):
             raise ValueError(f"{where} holds no episodes")
         self.meta = source_set.meta
+        self.where = where
         self.cameras = tuple(self.meta.cameras if cameras is None else cameras)
         self.image_size = _image_size(image_size)
+        changes_states = bool(self.transforms.of_stage("episode") or self.transforms.of_stage("online"))
+        self.frame_source = self._frame_source(frames, source_set, changes_states, frame_cache)
+        self._flipped = recorded_frames_flipped
         # What can be checked on the source is checked before the (long) episode stages run.
-        self._check_cameras()
+        self._scene_source = source_set
+        if self.frame_source == "render" or changes_states:
+            self._check_cameras()
         if obs_keys is not None:
             self._check_obs_keys(source_set, tuple(obs_keys), where)
         self.episodes, self.build_report = self._build(source_set, cache_dir, num_build_workers, progress)
@@ -81,6 +102,9 @@ class AugmentedDemoDataset(Dataset):
         if (built.env_args, built.action_space.kind) != (self.meta.env_args, self.meta.action_space.kind):
             self._env = None  # a stage changed what the scene is built from (SE3Retarget's action_kind)
         self.meta = built
+        self._scene_source = self.episodes.without_frames()
+        if self.frame_source == "recorded" and self._flipped is None:
+            self._flipped = self._detect_flip()
         self.obs_keys = tuple(obs_keys) if obs_keys is not None else _low_dim_keys(self.episodes)
         self._check_obs_keys(self.episodes, self.obs_keys, f"the augmented episodes of {where}")
         self.index = WindowIndex([len(e) for e in self.episodes], obs_horizon, action_horizon)
@@ -193,6 +217,43 @@ class AugmentedDemoDataset(Dataset):
         if unknown:
             raise KeyError(f"cameras {unknown} are not in the scene; it has {list(self._scene_cameras())}")
 
+    def _frame_source(self, frames: str, source: EpisodeSet, changes_states: bool, frame_cache: bool) -> str:
+        """'recorded' or 'render' (see `frames` in __init__), with a clear error where it cannot be."""
+        if frames == "render":
+            return "render"
+        missing = [(e.name, c) for e in source for c in self.cameras if f"{c}_image" not in e.obs]
+        if frames == "auto":
+            return "render" if changes_states or frame_cache or missing or not self.cameras else "recorded"
+        if changes_states:
+            raise ValueError(
+                f"{self.where}: frames='recorded' cannot serve counterfactual or retargeted states: their "
+                f"frames were never recorded (use frames='render' or 'auto')"
+            )
+        if missing:
+            demo, cam = missing[0]
+            raise KeyError(
+                f"{self.where}: demo {demo!r} has no recorded frames obs/{cam}_image for camera {cam!r}; "
+                f"it has {sorted(k for k in source[demo].obs if k.endswith('_image'))}"
+            )
+        return "recorded"
+
+    def _detect_flip(self) -> bool:
+        """Whether recorded frames are upside down, by comparing the first frame of each camera with a
+        render of its state both ways up; upright (robomimic's convention) when there is no model."""
+        ep = self.episodes[0]
+        if "model_file" not in ep.attrs and not is_builtin(self.meta.env_args):
+            return False
+        env = self._scene_env()
+        votes = []
+        state = np.asarray(ep.states[0])
+        env.scene.set_pose_state(state)
+        for cam in self.cameras:
+            recorded = np.asarray(ep.obs[f"{cam}_image"][0], dtype=np.float32)
+            h, w = recorded.shape[:2]
+            render = env.scene.render(cam, h, w).astype(np.float32)
+            votes.append(np.abs(render[::-1] - recorded).mean() < np.abs(render - recorded).mean())
+        return bool(np.mean(votes) > 0.5)
+
     def _scene_cameras(self) -> tuple[str, ...]:
         return self._scene_env().scene.cameras
 
@@ -200,12 +261,10 @@ class AugmentedDemoDataset(Dataset):
         return tuple(k for k in self.obs_keys if k != "object")
 
     # ---- per-process simulator -------------------------------------------------------------------------
-    def _scene_env(self) -> TaskEnv:
-        """This process's TaskEnv (a DataLoader worker builds its own on first use)."""
+    def _scene_env(self) -> ControlledEnv:
+        """This process's simulator (a DataLoader worker builds its own on first use)."""
         if self._env is None or self._pid != os.getpid():
-            self._env = TaskEnv(
-                task_from_env_args(self.meta.env_args), action_kind=self.meta.action_space.kind
-            )
+            self._env = make_env(self._scene_source, options=self.sim)
             self._pid = os.getpid()
             self._online_ready = False
         return self._env
@@ -253,8 +312,14 @@ class AugmentedDemoDataset(Dataset):
         obs_rows = np.concatenate([starts[w.episode] + w.obs_frames for w in windows])
         action_rows = torch.from_numpy(np.concatenate([starts[w.episode] + w.action_steps for w in windows]))
         states = np.concatenate([self._states(w, i) for w, i in zip(windows, indices, strict=True)])
-        env = self._scene_env()
-        images = {cam: self._images(env, states, cam, obs_rows).unflatten(0, (n, -1)) for cam in self.cameras}
+        if self.frame_source == "recorded":
+            env = None
+            images = {cam: self._recorded(cam, windows).unflatten(0, (n, -1)) for cam in self.cameras}
+        else:
+            env = self._scene_env()
+            images = {
+                cam: self._images(env, states, cam, obs_rows).unflatten(0, (n, -1)) for cam in self.cameras
+            }
         obs = {
             k: v.unflatten(0, (n, -1)).unbind() for k, v in self._obs(table, obs_rows, states, env).items()
         }
@@ -307,7 +372,24 @@ class AugmentedDemoDataset(Dataset):
             )
         return states
 
-    def _images(self, env: TaskEnv, states: np.ndarray, camera: str, rows: np.ndarray) -> torch.Tensor:
+    def _recorded(self, camera: str, windows) -> torch.Tensor:
+        """(frames, 3, H, W) float32 in [0, 1]: the recorded frames of the windows, upright, resized to
+        `image_size` where the file's differ."""
+        parts = []
+        for w in windows:
+            source = self.episodes[w.episode].obs[f"{camera}_image"]
+            unique, inverse = np.unique(w.obs_frames, return_inverse=True)  # h5py reads increasing rows
+            parts.append(np.asarray(source[unique])[inverse])
+        frames = np.concatenate(parts)
+        if self._flipped:
+            frames = frames[:, ::-1]
+        chw = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+        out = chw.to(torch.float32, memory_format=torch.contiguous_format).div_(255.0)
+        if tuple(out.shape[-2:]) != self.image_size:
+            out = torch.nn.functional.interpolate(out, size=self.image_size, mode="bilinear", antialias=True)
+        return out
+
+    def _images(self, env: ControlledEnv, states: np.ndarray, camera: str, rows: np.ndarray) -> torch.Tensor:
         """(frames, 3, H, W) float32 in [0, 1] of `camera` at `states` (rows of the frame cache, if on)."""
         if self.frames_path is not None:
             unique, inverse = np.unique(rows, return_inverse=True)  # h5py reads increasing, distinct rows
@@ -328,13 +410,15 @@ class AugmentedDemoDataset(Dataset):
         return self._frames
 
     def _obs(
-        self, table: _Table, rows: np.ndarray, states: np.ndarray, env: TaskEnv
+        self, table: _Table, rows: np.ndarray, states: np.ndarray, env: ControlledEnv | None
     ) -> dict[str, torch.Tensor]:
         picked = torch.from_numpy(rows)
+        # The objects are where an online counterfactual put them: their keys are recomputed.
+        moved = env.object_observations_of(states) if self.online and env is not None else {}
         out = {}
         for k in self.obs_keys:
-            if k == "object" and self.online:  # the objects are where the counterfactual put them
-                out[k] = torch.as_tensor(env.object_obs_of(states), dtype=torch.float32)
+            if k in moved:
+                out[k] = torch.as_tensor(moved[k], dtype=torch.float32)
             else:
                 out[k] = table.obs[k][picked]  # a gather: a copy, which transforms may write into
         return out
@@ -365,8 +449,13 @@ def _image_size(size: int | Sequence[int]) -> tuple[int, int]:
 
 
 def _low_dim_keys(episodes: EpisodeSet) -> tuple[str, ...]:
-    first = episodes[0]
-    return tuple(k for k, v in first.obs.items() if len(getattr(v, "shape", ())) == 2)
+    """The one-vector-per-step keys that every episode has (a counterfactual of a recorded dataset lacks
+    the keys that cannot be recomputed at its new states)."""
+    keys = [k for k, v in episodes[0].obs.items() if len(getattr(v, "shape", ())) == 2]
+    for e in episodes:
+        keys = [k for k in keys if k in e.obs]
+    return tuple(keys)
+
 
 
 def compute_stats(episodes: EpisodeSet, obs_keys: Sequence[str]) -> dict[str, dict[str, torch.Tensor]]:

@@ -99,9 +99,11 @@ def _read_demo(group: h5py.Group, name: str, source: str) -> Episode:
 
     group.visititems(collect)
     flat = {rel: _load(ds, rel, source) for rel, ds in datasets.items()}
-    for key in ("states", "actions"):
-        if key not in flat:
-            raise DatasetError(source, name, key, f"a dataset named '{key}'", "none")
+    if "actions" not in flat:
+        raise DatasetError(source, name, "actions", "a dataset named 'actions'", "none")
+    if "states" not in flat:
+        # A real robot's file has no simulator states: (T, 0), and nothing that needs a simulator works.
+        flat["states"] = np.zeros((len(flat["actions"]), 0))
     attrs = {k: v for k, v in group.attrs.items() if k != "rocoda_provenance"}
     if "rocoda_provenance" in group.attrs:
         provenance = Provenance.from_json(_as_str(group.attrs["rocoda_provenance"]))

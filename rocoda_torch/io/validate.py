@@ -105,7 +105,10 @@ def _file_problems(f: h5py.File, path: str) -> Iterator[DatasetError]:
 def _total_problems(path: str, data: h5py.Group, demos: list[str]) -> Iterator[DatasetError]:
     if "total" not in data.attrs:
         return
-    counted = sum(int(data[n].attrs.get("num_samples", _rows(data[n].get("states")))) for n in demos)
+    counted = sum(
+        int(data[n].attrs.get("num_samples", _rows(data[n].get("states", data[n].get("actions")))))
+        for n in demos
+    )
     total = data.attrs["total"]
     if np.ndim(total) != 0 or int(total) != counted:
         yield DatasetError(path, None, "data.attrs[total]", f"{counted} (the sum of num_samples)", str(total))
@@ -174,6 +177,8 @@ class _Demo:
 
     def __init__(self, path: str, name: str, group: h5py.Group) -> None:
         self.path, self.name, self.group = path, name, group
+        # Files of real robots have no simulator states: their actions set the number of steps.
+        self.ref = "states" if "states" in group else "actions"
 
     def error(self, key: str, expected: str, got: str) -> DatasetError:
         return DatasetError(self.path, self.name, key, expected, got)
@@ -181,13 +186,16 @@ class _Demo:
 
 def _demo_problems(path: str, name: str, group: h5py.Group) -> Iterator[DatasetError]:
     demo = _Demo(path, name, group)
-    for key in ("states", "actions"):
+    present = ("states", "actions") if "states" in group else ("actions",)
+    for key in present:
         ds = group.get(key)
         if not isinstance(ds, h5py.Dataset):
             yield demo.error(key, f"a dataset named '{key}'", "none" if ds is None else "a group")
             return
-    states, actions = group["states"], group["actions"]
-    for key, ds in (("states", states), ("actions", actions)):
+    actions = group["actions"]
+    states = group["states"] if "states" in group else actions
+    for key in present:
+        ds = group[key]
         if ds.ndim != 2:
             yield demo.error(key, "rank 2 (T, D)", f"rank {ds.ndim} with shape {ds.shape}")
             return
@@ -196,15 +204,15 @@ def _demo_problems(path: str, name: str, group: h5py.Group) -> Iterator[DatasetE
             return
     steps = states.shape[0]
     if actions.shape[0] != steps:
-        yield demo.error("actions", f"{steps} rows to match states", str(actions.shape[0]))
+        yield demo.error("actions", f"{steps} rows to match {demo.ref}", str(actions.shape[0]))
     if "num_samples" in group.attrs and int(group.attrs["num_samples"]) != steps:
         yield demo.error(
-            "attrs[num_samples]", f"{steps} to match states rows", str(group.attrs["num_samples"])
+            "attrs[num_samples]", f"{steps} to match {demo.ref} rows", str(group.attrs["num_samples"])
         )
     for key in ("rewards", "dones"):
         if key in group:
             yield from _check_vector(demo, key, group[key], steps)
-    for key in ("states", "actions"):
+    for key in present:
         yield from _check_finite(demo, key, group[key][()])
     for obs_group in ("obs", "next_obs"):
         if obs_group in group:
@@ -226,7 +234,7 @@ def _check_vector(demo: _Demo, key: str, ds: Any, steps: int) -> Iterator[Datase
     elif ds.ndim != 1:
         yield demo.error(key, "rank 1 (T,)", f"rank {ds.ndim} with shape {ds.shape}")
     elif ds.shape[0] != steps:
-        yield demo.error(key, f"{steps} rows to match states", str(ds.shape[0]))
+        yield demo.error(key, f"{steps} rows to match {demo.ref}", str(ds.shape[0]))
     elif not (np.issubdtype(ds.dtype, np.number) or ds.dtype == np.bool_):
         yield demo.error(key, "a numeric dtype", str(ds.dtype))
     else:
@@ -261,7 +269,7 @@ def _check_obs_group(demo: _Demo, prefix: str, group: Any, steps: int) -> Iterat
 def _check_obs(demo: _Demo, key: str, name: str, ds: h5py.Dataset, steps: int) -> Iterator[DatasetError]:
     if ds.ndim == 0 or ds.shape[0] != steps:
         got = str(ds.shape[0]) if ds.ndim else "a scalar"
-        yield demo.error(key, f"{steps} rows to match states", got)
+        yield demo.error(key, f"{steps} rows to match {demo.ref}", got)
         return
     if name.endswith("_image") and ds.ndim != 4:
         yield demo.error(key, "rank 4 (T, H, W, C) for an image", f"rank {ds.ndim} with shape {ds.shape}")
@@ -317,7 +325,7 @@ def _check_rows(demo: _Demo, key: str, ds: Any, steps: int) -> Iterator[DatasetE
     if not isinstance(ds, h5py.Dataset) or ds.ndim == 0:
         yield demo.error(key, "a (T, ...) dataset", _describe(ds))
     elif ds.shape[0] != steps:
-        yield demo.error(key, f"{steps} rows to match states", str(ds.shape[0]))
+        yield demo.error(key, f"{steps} rows to match {demo.ref}", str(ds.shape[0]))
     else:
         yield from _check_finite(demo, key, ds[()])
 
@@ -333,7 +341,7 @@ def _check_poses(
         yield demo.error(key, f"poses of shape {wanted}", f"shape {ds.shape}")
         return
     if ds.shape[0] != steps:
-        yield demo.error(key, f"{steps} rows to match states", str(ds.shape[0]))
+        yield demo.error(key, f"{steps} rows to match {demo.ref}", str(ds.shape[0]))
         return
     poses = ds[()]
     if not np.issubdtype(poses.dtype, np.floating):

@@ -18,9 +18,9 @@ import numpy as np
 
 from ..episodes import DatagenInfo, Episode, Provenance
 from ..geometry import matrix_to_axis_angle
-from ..sim.env import TaskEnv
 from ..sim.kinematics import ArmKinematics
 from ..sim.scene import Scene
+from ..sim.task_env import TaskEnv
 from ..sim.tasks.base import Subtask
 from .poses import bridge_steps, interpolate, pose_distance, symmetric_transform, transform_path
 from .sources import SourceDemo, subtask_bounds
@@ -112,7 +112,7 @@ class Retargeter:
         self.kin = {}
         if env.action_kind == "joint":
             scene = env.scene
-            self.kin = {a: ArmKinematics(scene.body_pose_matrix(scene.arm_names[a].base)) for a in self.arms}
+            self.kin = {a: ArmKinematics(scene.model, scene.arm_specs[a]) for a in self.arms}
         self.max_steps = int(config.max_steps_factor * max(s.length for s in sources))
         self.causes: Counter = Counter()
 
@@ -256,14 +256,14 @@ class Retargeter:
 
     def _member_target(self, arms: dict[str, _ArmState], arm: str, k: int) -> str | None:
         target = arms[arm].subtasks[k].target
-        return target if target in self.env.task.objects else None
+        return target if target in self.env.objects else None
 
     def _select(self, arm: str, st: _ArmState, sub: Subtask, rng) -> int:
         cfg = self.config
         if self._trial_source is not None and (not cfg.per_subtask or self._fixed_source):
             return self._trial_source
         n = len(self.sources)
-        if cfg.selection == "random" or sub.target not in self.env.task.objects:
+        if cfg.selection == "random" or sub.target not in self.env.objects:
             i = int(rng.integers(n))
         else:
             now = self.env.scene.object_pose_matrix(sub.target)
@@ -290,9 +290,9 @@ class Retargeter:
     ) -> np.ndarray:
         """Moves the source path with the target object (whose source pose is `src_pose`, or the source's
         at step s); fixtures and no target do not move: identity."""
-        if target is None or target not in self.env.task.objects:
+        if target is None or target not in self.env.objects:
             return np.eye(4)
-        order = self.env.task.symmetries.get(target)
+        order = self.env.symmetries.get(target)
         source_pose = src.objects[target][s] if src_pose is None else src_pose
         return symmetric_transform(
             self.env.scene.object_pose_matrix(target), source_pose, order, upright=self.config.upright
@@ -345,7 +345,7 @@ class Retargeter:
         if self.kin:
             # Tracked steps get their joint targets when they are reached (their pose is not known yet).
             fixed = [j for j, tr in enumerate(tracks) if tr is None]
-            res = self._ik(arm, st, all_poses[fixed]) if fixed else np.zeros((0, 7))
+            res = self._ik(arm, st, all_poses[fixed]) if fixed else np.zeros((0, self.kin[arm].dof))
             if res is None:
                 return f"{arm}: no IK solution for subtask {st.k}"
             for j, q in zip(fixed, res, strict=True):
@@ -425,7 +425,7 @@ class Retargeter:
         return np.concatenate(parts), np.stack(targets)
 
     def _succeeded(self, signals: dict[str, bool]) -> bool:
-        names = self.env.task.success_signals
+        names = self.env.success_signals
         return all(signals[n] for n in names) if names else self.env.success()
 
     def _check(self, checks: list, signals: dict[str, bool], step: int) -> str:

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..episodes import Episode, EpisodeSet
-from ..sim.env import TaskEnv
 from ..sim.kinematics import ArmKinematics
+from ..sim.task_env import TaskEnv
 from ..sim.tasks.base import Subtask
 
 
@@ -42,7 +42,7 @@ def load_sources(episodes: EpisodeSet, env: TaskEnv) -> list[SourceDemo]:
     to the recorded pose)."""
     arms = env.arms
     n = len(arms)
-    kin = {arm: ArmKinematics(env.scene.body_pose_matrix(env.scene.arm_names[arm].base)) for arm in arms}
+    kin = {arm: ArmKinematics(env.scene.model, env.scene.arm_specs[arm]) for arm in arms}
     out = []
     for ep in episodes:
         dg = ep.datagen
@@ -88,7 +88,7 @@ def _targets_from_actions(ep: Episode, env: TaskEnv, eef: np.ndarray, kin) -> np
     for i, arm in enumerate(env.arms):
         a = actions[:, i * k : (i + 1) * k]
         if env.action_kind == "joint":
-            out[:, i] = kin[arm].fk(a[:, :7])
+            out[:, i] = kin[arm].fk(a[:, :-1])
         elif env.action_kind == "abs_eef":
             out[:, i] = eef[:, i]
             out[:, i, :3, 3] = a[:, :3]

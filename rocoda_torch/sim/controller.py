@@ -1,9 +1,16 @@
-"""End-effector pose and joint-position control of one arm.
+"""End-effector pose and joint-position control of one arm, whatever its `ArmSpec` says it is.
 
-Each control step turns the commanded end-effector pose into joint-position targets by one damped
-least-squares step on MuJoCo's site Jacobian (with a null-space pull towards the ready pose), and the arm's
-position servos track them over the control period; gravity is compensated in the model (`gravcomp`).
-MuJoCo's own Jacobian is used here because it costs microseconds per step; batched IK over many poses (for
+- Position-servo arms (the built-in Panda): each control step turns the commanded end-effector pose into
+  joint-position targets by one damped least-squares step on MuJoCo's site Jacobian (with a null-space
+  pull towards the ready pose), and the servos track them over the control period; gravity is compensated
+  in the model (`gravcomp`).
+- Torque-driven arms (robosuite's, whose actuators are motors): an operational-space controller computes
+  torques at every physics substep, `J^T Lambda (kp e - kd v)` with the arm's own mass matrix, a null-space
+  pull towards the ready pose and the bias forces (gravity, Coriolis) compensated, as robosuite's OSC_POSE
+  does (kp 150, critically damped). Joint-position commands become a joint-space PD law on top of the
+  same compensation.
+
+MuJoCo's own Jacobian is used because it costs microseconds per step; batched IK over many poses (for
 retargeting into joint space) uses pytorch-kinematics instead.
 
 Action conventions (robosuite OSC_POSE): a delta action is (dx, dy, dz, ax, ay, az, gripper) in [-1, 1],
@@ -16,7 +23,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from .panda import FINGER_TRAVEL, JOINT_LIMITS, READY_Q
+from .arms import joint_addresses, name_ids
 from .scene import Scene
 
 POS_SCALE = 0.05
@@ -25,7 +32,9 @@ DAMPING = 1e-2  # DLS damping, squared below
 NULL_GAIN = 0.2  # fraction of the distance to the ready pose closed per step in the null space
 ABS_IK_ITERS = 30
 _DAMPING_6 = DAMPING**2 * np.eye(6)
-_EYE_7 = np.eye(7)
+OSC_KP = 150.0  # robosuite OSC_POSE's default stiffness, critically damped
+OSC_NULL_KP = 10.0
+JOINT_KP = 100.0  # joint-space PD of torque-driven arms given joint targets
 
 
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -62,33 +71,44 @@ def axis_angle_between(R_from: np.ndarray, R_to: np.ndarray) -> np.ndarray:
 
 
 class ArmController:
-    """Turns one arm's action slice into actuator controls."""
+    """Turns one arm's action slice into actuator commands (see the module docstring for the two drives).
+
+    `substep()` must run before every physics substep when `needs_substeps` (torque drive); position-servo
+    arms are set once per control step."""
 
     def __init__(self, scene: Scene, arm: str, *, pos_scale: float = POS_SCALE, rot_scale: float = ROT_SCALE):
         self.scene = scene
         self.arm = arm
-        names = scene.arm_names[arm]
+        spec = scene.arm_specs[arm]
+        self.spec = spec
         m = scene.model
-        jid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in names.joints]
-        self.qpos_idx = np.array([m.jnt_qposadr[j] for j in jid])
-        self.dof_idx = np.array([m.jnt_dofadr[j] for j in jid])
-        fid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in names.fingers]
-        self.finger_qpos_idx = np.array([m.jnt_qposadr[j] for j in fid])
-        self.act_idx = np.array(
-            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in names.actuators]
-        )
-        self.grip_act_idx = np.array(
-            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in names.gripper_actuators]
-        )
-        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, names.tcp_site)
-        self.lo = np.array([lim[0] for lim in JOINT_LIMITS])
-        self.hi = np.array([lim[1] for lim in JOINT_LIMITS])
-        self.q_rest = np.array(READY_Q)
+        self.qpos_idx, self.dof_idx = joint_addresses(m, spec.joints)
+        self.finger_qpos_idx, _ = joint_addresses(m, spec.fingers)
+        self.act_idx = name_ids(m, mujoco.mjtObj.mjOBJ_ACTUATOR, spec.actuators)
+        self.grip_act_idx = name_ids(m, mujoco.mjtObj.mjOBJ_ACTUATOR, spec.gripper_actuators)
+        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, spec.tcp_site)
+        self.lo = np.array([lim[0] for lim in spec.limits])
+        self.hi = np.array([lim[1] for lim in spec.limits])
+        self.q_rest = np.array(spec.ready, dtype=np.float64)
+        self.dof = spec.dof
+        self._eye = np.eye(self.dof)
         self.pos_scale, self.rot_scale = pos_scale, rot_scale
+        self.torque = spec.drive == "torque"
+        self.needs_substeps = self.torque
+        gear = m.actuator_gear[self.act_idx, 0]
+        self._gear = np.where(gear == 0, 1.0, gear)
+        limited = m.actuator_ctrllimited[self.act_idx].astype(bool)
+        rng = m.actuator_ctrlrange[self.act_idx]
+        self._tau_lo = np.where(limited, rng[:, 0], -np.inf)
+        self._tau_hi = np.where(limited, rng[:, 1], np.inf)
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
+        self._mass = np.zeros((m.nv, m.nv))
         self._scratch = mujoco.MjData(m)  # for absolute-pose IK iterations, never stepped
         self.goal = np.eye(4)  # the last commanded end-effector pose (MimicGen's "target pose")
+        self.joint_goal: np.ndarray | None = None  # torque drive: joint targets instead of a pose
+        self.gripper_goal = -1.0
+        self.gripper_now = -1.0  # the gripper command actually applied (moves at gripper_speed)
 
     # ---- reading -------------------------------------------------------------------------------------
     def joint_positions(self, data: mujoco.MjData | None = None) -> np.ndarray:
@@ -131,6 +151,10 @@ class ArmController:
     def apply_pose(self, goal: np.ndarray, gripper: float, *, iterations: int = 1) -> None:
         """Servo towards an absolute end-effector pose (4x4, world frame)."""
         self.goal = np.array(goal, dtype=np.float64)
+        if self.torque:
+            self.joint_goal = None
+            self._set_gripper(gripper)
+            return
         if iterations == 1:
             q_des = self._ik_step(self.scene.data, self.joint_positions(), self.goal)
         else:
@@ -138,9 +162,73 @@ class ArmController:
         self.apply_joints(q_des, gripper)
 
     def apply_joints(self, q_des: np.ndarray, gripper: float) -> None:
-        d = self.scene.data
-        d.ctrl[self.act_idx] = np.clip(q_des, self.lo, self.hi)
-        d.ctrl[self.grip_act_idx] = FINGER_TRAVEL * (1.0 - float(np.clip(gripper, -1.0, 1.0))) / 2.0
+        q_des = np.clip(np.asarray(q_des, dtype=np.float64), self.lo, self.hi)
+        if self.torque:
+            self.joint_goal = q_des
+        else:
+            self.scene.data.ctrl[self.act_idx] = q_des
+        self._set_gripper(gripper)
+
+    def hold(self) -> None:
+        """Command the current pose and joints (after a reset or a state set), the gripper as it is."""
+        self.goal = self.eef_pose()
+        self.joint_goal = None
+        self.sync_gripper()
+        if not self.torque:
+            self.scene.data.ctrl[self.act_idx] = np.clip(self.joint_positions(), self.lo, self.hi)
+
+    def _set_gripper(self, gripper: float) -> None:
+        self.gripper_goal = float(np.clip(gripper, -1.0, 1.0))
+        speed = self.spec.gripper_speed
+        if speed is None:
+            self.gripper_now = self.gripper_goal
+        else:
+            # As robosuite's grippers: each control step the command walks towards the sign of the action.
+            self.gripper_now = float(np.clip(self.gripper_now + speed * np.sign(self.gripper_goal), -1, 1))
+        self.scene.data.ctrl[self.grip_act_idx] = self.spec.gripper_command(self.gripper_now)
+
+    def sync_gripper(self) -> None:
+        """Take the gripper command from the actuators' current controls (after a state is set)."""
+        lo, hi = np.asarray(self.spec.gripper_open), np.asarray(self.spec.gripper_closed)
+        span = hi - lo
+        if len(span) and np.all(np.abs(span) > 0):
+            s = float(np.mean((self.scene.data.ctrl[self.grip_act_idx] - lo) / span))
+            self.gripper_now = float(np.clip(2.0 * s - 1.0, -1.0, 1.0))
+
+    def substep(self) -> None:
+        """Torques of a torque-driven arm for the next physics substep."""
+        self.scene.data.ctrl[self.act_idx] = np.clip(self._torques(), self._tau_lo, self._tau_hi) / self._gear
+
+    def _torques(self) -> np.ndarray:
+        m, d = self.scene.model, self.scene.data
+        dof = self.dof_idx
+        q, qd = d.qpos[self.qpos_idx], d.qvel[dof]
+        mujoco.mj_fullM(m, self._mass, d.qM)
+        M = self._mass[np.ix_(dof, dof)]
+        bias = d.qfrc_bias[dof]
+        if self.joint_goal is not None:
+            kd = 2.0 * np.sqrt(JOINT_KP)
+            return M @ (JOINT_KP * (self.joint_goal - q) - kd * qd) + bias
+        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.site)
+        Jp, Jr = self._jacp[:, dof], self._jacr[:, dof]
+        J = np.vstack((Jp, Jr))
+        current = self.eef_pose()
+        e_pos = self.goal[:3, 3] - current[:3, 3]
+        e_rot = axis_angle_between(current[:3, :3], self.goal[:3, :3])
+        kd = 2.0 * np.sqrt(OSC_KP)
+        M_inv = np.linalg.inv(M)
+        # Position and orientation decoupled, each with its own task-space inertia (robosuite's default).
+        lam_p = np.linalg.pinv(Jp @ M_inv @ Jp.T, rcond=1e-6)
+        lam_r = np.linalg.pinv(Jr @ M_inv @ Jr.T, rcond=1e-6)
+        force = lam_p @ (OSC_KP * e_pos - kd * (Jp @ qd))
+        torque = lam_r @ (OSC_KP * e_rot - kd * (Jr @ qd))
+        tau = Jp.T @ force + Jr.T @ torque
+        # Null-space pull to the ready pose, projected so that it does not disturb the end effector.
+        lam = np.linalg.pinv(J @ M_inv @ J.T, rcond=1e-6)
+        J_bar = M_inv @ J.T @ lam
+        kd_null = 2.0 * np.sqrt(OSC_NULL_KP)
+        tau_null = M @ (OSC_NULL_KP * (self.q_rest - q) - kd_null * qd)
+        return tau + (self._eye - J.T @ J_bar.T) @ tau_null + bias
 
     # ---- inverse kinematics ----------------------------------------------------------------------------
     def _ik_step(self, data: mujoco.MjData, q: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -153,7 +241,7 @@ class ArmController:
         )
         J_pinv = J.T @ np.linalg.inv(J @ J.T + _DAMPING_6)
         dq = J_pinv @ err
-        dq += (_EYE_7 - J_pinv @ J) @ (NULL_GAIN * (self.q_rest - q))
+        dq += (self._eye - J_pinv @ J) @ (NULL_GAIN * (self.q_rest - q))
         return np.clip(q + dq, self.lo, self.hi)
 
     def solve_ik(self, goal: np.ndarray, q_init: np.ndarray, *, iterations: int = ABS_IK_ITERS) -> np.ndarray:

@@ -1,8 +1,11 @@
-"""`TaskEnv`: a built-in task's Scene with one controller per arm, stepped at the control rate."""
+"""`ControlledEnv`: a Scene with one controller per arm, stepped at the control rate: the interface of the
+simulator boundary (`sim/boundary.py`). Implementations: `TaskEnv` (`sim/task_env.py`, the built-in tasks)
+and `ModelFileEnv` (`sim/model_env.py`, a recorded dataset's own model)."""
 
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 
 import mujoco
 import numpy as np
@@ -10,10 +13,7 @@ import numpy as np
 from ..episodes import ActionSpace, EpisodeMeta
 from ..geometry import matrix_to_quat, pose_matrices
 from .controller import POS_SCALE, ROT_SCALE, ArmController, matrix_from_axis_angle, quat_from_matrix
-from .mjcf import CONTROL_HZ, TIMESTEP
-from .panda import ready_qpos
 from .scene import Scene
-from .tasks.base import Task
 
 ACTION_KINDS = ("delta_eef", "abs_eef", "joint")
 
@@ -23,82 +23,67 @@ def quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
     return np.asarray(q)[..., [1, 2, 3, 0]]
 
 
-class TaskEnv:
-    """Steps a task at `control_hz`; each step applies one action row to every arm.
+class ControlledEnv(ABC):
+    """Steps a Scene at `control_hz`; each step applies one action row to every arm (robosuite's action
+    layout: the arms' slices one after the other, each ending with its gripper command).
 
-    After `reset` and every `step`, the MuJoCo data is forwarded at the current state, so poses, contacts
-    and renders describe the state that the next action will be taken in.
+    After `reset`/`set_state` and every `step`, the MuJoCo data is forwarded at the current state, so poses,
+    contacts and renders describe the state that the next action will be taken in. Subclasses say what the
+    scene is (`objects`, `symmetries`, `cameras`), how a new scene is drawn (`reset`), and what its signals
+    and success are.
     """
 
-    def __init__(self, task: Task, *, action_kind: str = "delta_eef") -> None:
+    objects: tuple[str, ...] = ()
+    subtasks: tuple = ()  # Subtask declarations for retargeting (tasks.base.Subtask)
+    symmetries: dict[str, int | str] = {}
+    success_signals: tuple[str, ...] = ()
+    cameras: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        action_kind: str,
+        control_hz: float,
+        pos_scale: float = POS_SCALE,
+        rot_scale: float = ROT_SCALE,
+    ) -> None:
         if action_kind not in ACTION_KINDS:
             raise ValueError(f"action_kind must be one of {ACTION_KINDS}, got {action_kind!r}")
-        self.task = task
+        self.scene = scene
+        self.model = scene.model
         self.action_kind = action_kind
-        self.model = mujoco.MjModel.from_xml_string(task.build_xml())
-        self.scene = Scene(self.model, arms=task.arms, objects=task.objects, fixtures=task.fixtures)
-        self.controllers = {arm: ArmController(self.scene, arm) for arm in task.arms}
-        self.substeps = round(1.0 / (CONTROL_HZ * TIMESTEP))
-        self.dims_per_arm = 8 if action_kind == "joint" else 7
+        self.control_hz = float(control_hz)
+        self.controllers = {
+            arm: ArmController(scene, arm, pos_scale=pos_scale, rot_scale=rot_scale)
+            for arm in scene.arm_specs
+        }
+        self._substepped = [c for c in self.controllers.values() if c.needs_substeps]
+        self.substeps = max(1, round(1.0 / (self.control_hz * self.model.opt.timestep)))
+        dofs = {c.dof for c in self.controllers.values()}
+        if action_kind == "joint" and len(dofs) > 1:
+            raise ValueError(f"joint actions need arms with one number of joints, got {sorted(dofs)}")
+        self.dims_per_arm = (dofs.pop() + 1) if action_kind == "joint" else 7
+        self.pos_scale, self.rot_scale = pos_scale, rot_scale
         self.t = 0
 
     # ---- description ---------------------------------------------------------------------------------
     @property
     def arms(self) -> tuple[str, ...]:
-        return tuple(self.task.arms)
+        return tuple(self.scene.arm_specs)
 
     @property
     def action_dim(self) -> int:
         return self.dims_per_arm * len(self.arms)
 
     def action_space(self) -> ActionSpace:
-        return ActionSpace(self.action_kind, self.arms, self.dims_per_arm, POS_SCALE, ROT_SCALE)
-
-    def meta(self) -> EpisodeMeta:
-        return EpisodeMeta(
-            task=self.task.name,
-            env_name=f"rocoda/{self.task.name}",
-            env_args={
-                "env_name": f"rocoda/{self.task.name}",
-                "type": "rocoda",
-                "env_kwargs": {
-                    "task": self.task.name,
-                    "task_config": self.task.config(),
-                    "control_freq": CONTROL_HZ,
-                    "action_kind": self.action_kind,
-                },
-            },
-            entities=self.scene.entities,
-            cameras=self.task.cameras,
-            action_space=self.action_space(),
-            control_hz=CONTROL_HZ,
-        )
+        return ActionSpace(self.action_kind, self.arms, self.dims_per_arm, self.pos_scale, self.rot_scale)
 
     # ---- episode control -----------------------------------------------------------------------------
-    def reset(self, rng: np.random.Generator) -> np.ndarray:
-        """A new initial state: arms at the ready pose, objects placed by the task's sampler, settled."""
-        d = self.scene.data
-        mujoco.mj_resetData(self.model, d)
-        for ctrl in self.controllers.values():
-            d.qpos[ctrl.qpos_idx] = ready_qpos()
-            d.qpos[ctrl.finger_qpos_idx] = 0.04
-            ctrl.apply_joints(ready_qpos(), -1.0)
-        self.task.place_objects(self.scene, rng)
-        self.scene.forward()
-        # Let objects come to rest on their supports before the demo begins.
-        mujoco.mj_step(self.model, d, nstep=50)
-        d.time = 0.0
-        d.qvel[:] = 0.0
-        self.scene.set_state(self.scene.get_state())
-        for ctrl in self.controllers.values():
-            ctrl.goal = ctrl.eef_pose()
-        self.t = 0
-        return self.scene.get_state()
-
     def set_state(self, state: np.ndarray) -> None:
         self.scene.set_state(state)
         for ctrl in self.controllers.values():
-            ctrl.goal = ctrl.eef_pose()
+            ctrl.hold()
 
     def step(self, action: np.ndarray) -> None:
         action = np.asarray(action, dtype=np.float64)
@@ -106,7 +91,7 @@ class TaskEnv:
             raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError("action contains NaN or inf")
-        d = self.scene.data
+        m, d = self.model, self.scene.data
         # The warm start is cleared so each control step depends on (state, action) alone: replays are exact.
         d.qacc_warmstart[:] = 0.0
         k = self.dims_per_arm
@@ -121,21 +106,53 @@ class TaskEnv:
                 ctrl.apply_pose(goal, a[6])
             else:
                 ctrl.goal = ctrl.eef_pose()
-                ctrl.apply_joints(a[:7], a[7])
-        mujoco.mj_step(self.model, d, nstep=self.substeps)
-        mujoco.mj_forward(self.model, d)
+                ctrl.apply_joints(a[:-1], a[-1])
+        if self._substepped:
+            for _ in range(self.substeps):
+                for ctrl in self._substepped:
+                    ctrl.substep()
+                mujoco.mj_step(m, d)
+        else:
+            mujoco.mj_step(m, d, nstep=self.substeps)
+        mujoco.mj_forward(m, d)
         self.t += 1
 
     def get_state(self) -> np.ndarray:
         return self.scene.get_state()
 
-    # ---- readings ------------------------------------------------------------------------------------
+    @abstractmethod
+    def reset(self, rng: np.random.Generator) -> np.ndarray:
+        """Draw a new initial scene from `rng`, set it and return its state."""
+
+    @abstractmethod
     def success(self) -> bool:
-        return self.task.success(self.scene)
+        """Whether the task is done at the current state."""
+
+    @abstractmethod
+    def meta(self) -> EpisodeMeta:
+        """The metadata of episodes recorded in this env."""
 
     def signals(self) -> dict[str, bool]:
-        return self.task.signals(self.scene)
+        """Subtask signals at the current state (MimicGen's subtask_term_signals); none by default."""
+        return {}
 
+    def gripper_qpos(self, fingers: np.ndarray) -> np.ndarray:
+        """The `<arm>_gripper_qpos` observation from finger joint positions (T, n_fingers)."""
+        return fingers
+
+    def episode_attrs(self) -> dict:
+        """Per-demo attributes every episode recorded in this env carries (a recorded scene's model_file)."""
+        return {}
+
+    def object_observations_of(self, states: np.ndarray) -> dict[str, np.ndarray]:
+        """The observation keys that depend on object states (what a counterfactual changes)."""
+        return {"object": self.object_obs_of(states)}
+
+    def stale_obs_keys(self) -> list[str]:
+        """Recorded observation keys that cannot be recomputed at changed states."""
+        return []
+
+    # ---- readings ------------------------------------------------------------------------------------
     def eef_poses(self) -> np.ndarray:
         """(n_arms, 4, 4) end-effector poses."""
         return np.stack([c.eef_pose() for c in self.controllers.values()])
@@ -144,7 +161,7 @@ class TaskEnv:
         return np.stack([c.goal.copy() for c in self.controllers.values()])
 
     def object_poses(self) -> dict[str, np.ndarray]:
-        return {name: self.scene.object_pose_matrix(name) for name in self.task.objects}
+        return {name: self.scene.object_pose_matrix(name) for name in self.objects}
 
     def observe(self) -> dict[str, np.ndarray]:
         """Low-dimensional observations in robosuite's key names and conventions (quaternions xyzw)."""
@@ -158,10 +175,9 @@ class TaskEnv:
             obs[f"{arm}_joint_vel"] = ctrl.joint_velocities()
             obs[f"{arm}_eef_pos"] = T[:3, 3].copy()
             obs[f"{arm}_eef_quat"] = quat_wxyz_to_xyzw(quat_from_matrix(T[:3, :3]))
-            fingers = ctrl.finger_positions()
-            obs[f"{arm}_gripper_qpos"] = np.array([fingers[0], -fingers[1]])
+            obs[f"{arm}_gripper_qpos"] = self.gripper_qpos(ctrl.finger_positions()[None])[0]
         parts = []
-        for name in self.task.objects:
+        for name in self.objects:
             pos, quat = self.scene.object_pose(name)
             parts.append(np.concatenate((pos, quat_wxyz_to_xyzw(quat))))
         obs["object"] = np.concatenate(parts) if parts else np.zeros(0)
@@ -171,7 +187,7 @@ class TaskEnv:
         """(T, 4, 4) pose of every object along flat states, read from their free joints (no simulation)."""
         states = np.atleast_2d(states)
         out = {}
-        for name in self.task.objects:
+        for name in self.objects:
             qp = self.scene.object_qpos_slice(name)
             q = states[:, 1 + qp.start : 1 + qp.stop]
             out[name] = pose_matrices(q[:, :3], q[:, 3:7])
@@ -181,7 +197,7 @@ class TaskEnv:
         """The 'object' observation of `observe()` along flat states, without simulating."""
         states = np.atleast_2d(states)
         parts = []
-        for name in self.task.objects:
+        for name in self.objects:
             qp = self.scene.object_qpos_slice(name)
             q = states[:, 1 + qp.start : 1 + qp.stop]
             parts.append(np.concatenate((q[:, :3], quat_wxyz_to_xyzw(q[:, 3:7])), axis=1))
@@ -201,8 +217,7 @@ class TaskEnv:
             obs[f"{arm}_joint_vel"] = states[:, 1 + nq + ctrl.dof_idx]
             obs[f"{arm}_eef_pos"] = eef_poses[:, i, :3, 3].copy()
             obs[f"{arm}_eef_quat"] = quat_wxyz_to_xyzw(matrix_to_quat(eef_poses[:, i, :3, :3]))
-            fingers = states[:, 1 + ctrl.finger_qpos_idx]
-            obs[f"{arm}_gripper_qpos"] = np.stack((fingers[:, 0], -fingers[:, 1]), axis=1)
+            obs[f"{arm}_gripper_qpos"] = self.gripper_qpos(states[:, 1 + ctrl.finger_qpos_idx])
         obs["object"] = self.object_obs_of(states)
         return obs
 

@@ -11,16 +11,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .controller import axis_angle_between, matrix_from_axis_angle
+from .env import ControlledEnv
 
-if TYPE_CHECKING:
-    from .env import TaskEnv
-
-PoseFn = Callable[["TaskEnv"], np.ndarray]
+PoseFn = Callable[[ControlledEnv], np.ndarray]
 OPEN, CLOSE = -1.0, 1.0
 
 
@@ -63,7 +60,7 @@ class Hold:
 
 @dataclass
 class WaitUntil:
-    condition: Callable[[TaskEnv], bool]
+    condition: Callable[[ControlledEnv], bool]
     gripper: float
     max_steps: int = 200
 
@@ -72,7 +69,7 @@ class WaitUntil:
 class Do:
     """Runs a side effect (such as remembering a grasp offset) and takes no control step."""
 
-    effect: Callable[[TaskEnv], None]
+    effect: Callable[[ControlledEnv], None]
 
 
 Step = MoveTo | Hold | WaitUntil | Do
@@ -93,7 +90,7 @@ class ArmProgram:
     def done(self) -> bool:
         return self.index >= len(self.steps)
 
-    def act(self, env: TaskEnv) -> np.ndarray:
+    def act(self, env: ControlledEnv) -> np.ndarray:
         ctrl = env.controllers[self.arm]
         if self.command is None:
             self.command = ctrl.eef_pose()
@@ -171,7 +168,7 @@ class Expert:
     def done(self) -> bool:
         return all(p.done for p in self.programs.values())
 
-    def act(self, env: TaskEnv) -> np.ndarray:
+    def act(self, env: ControlledEnv) -> np.ndarray:
         return np.concatenate([self.programs[arm].act(env) for arm in env.arms])
 
     @property

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .arms import ArmSpec
+
 # (a, d, alpha) per joint, then the flange; Franka's published parameters.
 DH = (
     (0.0, 0.333, 0.0),
@@ -90,6 +92,28 @@ class ArmNames:
     @property
     def eye_camera(self) -> str:
         return f"{self.prefix}eye_in_hand"
+
+
+def panda_arm(prefix: str, name: str = "") -> ArmSpec:
+    """The spec of a built-in Panda written by `arm_body_xml(prefix, ...)`: position-servo joints, fingers
+    open at 0.04 m each for gripper -1 and closed at 0 for +1."""
+    names = ArmNames(prefix)
+    return ArmSpec(
+        joints=names.joints,
+        actuators=names.actuators,
+        fingers=names.fingers,
+        gripper_actuators=names.gripper_actuators,
+        base=names.base,
+        hand=names.hand,
+        tcp_site=names.tcp_site,
+        limits=JOINT_LIMITS,
+        ready=READY_Q,
+        drive="position",
+        gripper_open=(FINGER_TRAVEL, FINGER_TRAVEL),
+        gripper_closed=(0.0, 0.0),
+        finger_bodies=names.finger_bodies,
+        name=name or prefix.rstrip("_"),
+    )
 
 
 def _fmt(values) -> str:
@@ -208,32 +232,3 @@ def arm_defaults_xml() -> str:
 
 def ready_qpos() -> np.ndarray:
     return np.array(READY_Q, dtype=np.float64)
-
-
-def arm_urdf() -> str:
-    """The same kinematic chain as URDF (base -> link1..7 -> hand -> tcp), for pytorch-kinematics.
-
-    URDF rather than MJCF because pytorch-kinematics 0.10's MJCF parser does not accept the joint-type
-    enums of mujoco 4; the chain is generated from the same DH table, so the two models cannot drift apart.
-    """
-    links = ['<link name="base"/>']
-    joints = []
-    parent = "base"
-    for i, (a, d, alpha) in enumerate(DH):
-        child = f"link{i + 1}"
-        lo, hi = JOINT_LIMITS[i]
-        links.append(f'<link name="{child}"/>')
-        joints.append(
-            f'<joint name="joint{i + 1}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
-            f'<origin xyz="{_fmt(_link_origin(a, d, alpha))}" rpy="{alpha:.9g} 0 0"/><axis xyz="0 0 1"/>'
-            f'<limit lower="{lo}" upper="{hi}" effort="87" velocity="2.175"/></joint>'
-        )
-        parent = child
-    links += ['<link name="hand"/>', '<link name="tcp"/>']
-    joints.append(
-        f'<joint name="hand_joint" type="fixed"><parent link="link7"/><child link="hand"/>'
-        f'<origin xyz="0 0 {FLANGE_D}" rpy="0 0 {-math.pi / 4:.9g}"/></joint>'
-        f'<joint name="tcp_joint" type="fixed"><parent link="hand"/><child link="tcp"/>'
-        f'<origin xyz="0 0 {HAND_TO_TCP}" rpy="0 0 0"/></joint>'
-    )
-    return '<robot name="rocoda_panda">' + "".join(links + joints) + "</robot>"

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..episodes import DatagenInfo, Episode, EpisodeSet, Provenance
-from .env import TaskEnv
+from .task_env import TaskEnv
 from .tasks import make_task
 
 SUCCESS_HOLD_STEPS = 5  # steps the success check must hold before an expert episode ends

@@ -6,13 +6,14 @@ matrices. Rendering is offscreen (set MUJOCO_GL=egl or osmesa on a machine witho
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from ..episodes import Entity
-from .panda import ArmNames
+from .arms import ArmSpec
 
 
 @dataclass(frozen=True)
@@ -30,32 +31,35 @@ class Contact:
 class Scene:
     """Named access to a MuJoCo model: state, entity poses, contacts and cameras.
 
-    `arms` maps an arm's entity name to its MJCF name prefix; `objects` names bodies with a free joint;
-    `fixtures` names static bodies. Every geom belongs to the entity whose body tree holds it, or to
-    '' (the world) if none does.
+    `arms` maps an arm's entity name to its `ArmSpec`; `objects` names bodies with a free joint (or maps
+    object names to such bodies, as robosuite's `cubeA` -> `cubeA_main`); `fixtures` names static bodies.
+    Every geom belongs to the entity whose body tree holds it, or to '' (the world) if none does.
     """
 
     def __init__(
         self,
         model: mujoco.MjModel,
         *,
-        arms: dict[str, str],
-        objects: tuple[str, ...] = (),
-        fixtures: tuple[str, ...] = (),
+        arms: Mapping[str, ArmSpec],
+        objects: Sequence[str] | Mapping[str, str] = (),
+        fixtures: Sequence[str] = (),
     ) -> None:
         self.model = model
         self.data = mujoco.MjData(model)
-        self.arm_names = {name: ArmNames(prefix) for name, prefix in arms.items()}
+        self.arm_specs: dict[str, ArmSpec] = dict(arms)
+        for spec in self.arm_specs.values():
+            spec.check(model)
+        object_bodies = dict(objects) if isinstance(objects, Mapping) else {n: n for n in objects}
         self.entities = (
-            tuple(Entity(n, "arm", self.arm_names[n].hand) for n in arms)
-            + tuple(Entity(n, "object", n) for n in objects)
+            tuple(Entity(n, "arm", self.arm_specs[n].hand) for n in arms)
+            + tuple(Entity(n, "object", b) for n, b in object_bodies.items())
             + tuple(Entity(n, "fixture", n) for n in fixtures)
         )
         self._entity_index = {e.name: i for i, e in enumerate(self.entities)}
         self._object_qpos = {}
         self._object_qvel = {}
-        for name in objects:
-            body = self._id(mujoco.mjtObj.mjOBJ_BODY, name)
+        for name, body_name in object_bodies.items():
+            body = self._id(mujoco.mjtObj.mjOBJ_BODY, body_name)
             jnt = model.body_jntadr[body]
             if jnt < 0 or model.jnt_type[jnt] != mujoco.mjtJoint.mjJNT_FREE:
                 raise ValueError(f"object {name!r} must be a body with a free joint")
@@ -63,11 +67,14 @@ class Scene:
             self._object_qvel[name] = int(model.jnt_dofadr[jnt])
         for name in fixtures:
             self._id(mujoco.mjtObj.mjOBJ_BODY, name)
-        self.geom_entity = self._geom_entities(arms)
+        self.geom_entity = self._geom_entities()
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._geom_cache: dict[tuple[str, str], np.ndarray] = {}
         self._camera_names: tuple[str, ...] | None = None
         self.shadows = False
+        # Which geom and site groups are drawn; recorded scenes set their framework's choice (robosuite
+        # hides collision geoms, group 0, and every site).
+        self.visual = mujoco.MjvOption()
         mujoco.mj_forward(model, self.data)
 
     # ---- names and ids -------------------------------------------------------------------------------
@@ -80,15 +87,15 @@ class Scene:
     def body_id(self, name: str) -> int:
         return self._id(mujoco.mjtObj.mjOBJ_BODY, name)
 
-    def _geom_entities(self, arms: dict[str, str]) -> np.ndarray:
+    def _geom_entities(self) -> np.ndarray:
         """Entity index per geom (-1 for the world), found by walking each geom's body up to its root."""
         m = self.model
         root_entity = {}
         for e in self.entities:
             if e.kind == "arm":
-                root_entity[self.body_id(self.arm_names[e.name].base)] = self._entity_index[e.name]
+                root_entity[self.body_id(self.arm_specs[e.name].base)] = self._entity_index[e.name]
             else:
-                root_entity[self.body_id(e.name)] = self._entity_index[e.name]
+                root_entity[self.body_id(e.body or e.name)] = self._entity_index[e.name]
         out = np.full(m.ngeom, -1, dtype=np.int64)
         for g in range(m.ngeom):
             b = int(m.geom_bodyid[g])
@@ -187,7 +194,7 @@ class Scene:
         return T
 
     def object_pose_matrix(self, name: str) -> np.ndarray:
-        return self.body_pose_matrix(self._check_object(name))
+        return self.body_pose_matrix(self.entities[self._entity_index[self._check_object(name)]].body)
 
     def site_pose_matrix(self, site: str) -> np.ndarray:
         s = self._id(mujoco.mjtObj.mjOBJ_SITE, site)
@@ -197,7 +204,7 @@ class Scene:
         return T
 
     def eef_pose_matrix(self, arm: str) -> np.ndarray:
-        return self.site_pose_matrix(self.arm_names[self._check_arm(arm)].tcp_site)
+        return self.site_pose_matrix(self.arm_specs[self._check_arm(arm)].tcp_site)
 
     def _check_object(self, name: str) -> str:
         if name not in self._object_qpos:
@@ -205,8 +212,8 @@ class Scene:
         return name
 
     def _check_arm(self, name: str) -> str:
-        if name not in self.arm_names:
-            raise KeyError(f"unknown arm {name!r}; arms are {list(self.arm_names)}")
+        if name not in self.arm_specs:
+            raise KeyError(f"unknown arm {name!r}; arms are {list(self.arm_specs)}")
         return name
 
     # ---- contacts ------------------------------------------------------------------------------------
@@ -316,7 +323,7 @@ class Scene:
         elif segmentation:
             r.enable_segmentation_rendering()
         try:
-            r.update_scene(self.data, camera=camera)
+            r.update_scene(self.data, camera=camera, scene_option=self.visual)
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
             return r.render(out=out)
         finally:

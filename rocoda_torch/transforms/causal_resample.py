@@ -29,8 +29,8 @@ from ..causal.phases import PhaseTable, segment
 from ..causal.resample import CounterfactualSampler, RejectionStats
 from ..causal.validate import CounterfactualValidator
 from ..episodes import Episode, EpisodeSet
-from ..sim.env import TaskEnv
-from ..sim.tasks import task_from_env_args
+from ..sim.boundary import SimOptions, make_env
+from ..sim.env import ControlledEnv
 
 STREAM = 0xCA05  # random stream id of this transform, so its draws never coincide with another's
 
@@ -50,6 +50,7 @@ class CausalResample:
         settle_tol: float = 3e-3,
         max_draws: int = 8,
         include_sources: bool = True,
+        sim: SimOptions | None = None,
     ) -> None:
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
@@ -67,6 +68,7 @@ class CausalResample:
         self.max_draws = max_draws
         # In a Dataset, the counterfactuals are added to the episodes they were drawn from.
         self.keeps_sources = include_sources
+        self.sim = sim  # how to build the simulator of a recorded dataset (asset roots, overrides)
         self._bound: _Bound | None = None
 
     @property
@@ -100,7 +102,7 @@ class CausalResample:
         return f"CausalResample(mode={self.mode!r}, spec={spec}, num_per_episode={self.num_per_episode})"
 
     # ---- binding -------------------------------------------------------------------------------------
-    def prepare(self, episodes: EpisodeSet, env: TaskEnv | None = None) -> CausalResample:
+    def prepare(self, episodes: EpisodeSet, env: ControlledEnv | None = None) -> CausalResample:
         """Bind to a dataset: phases, graphs and the sampler. Raises on a spec that does not fit the data."""
         self._bound = _Bound(self, episodes.without_frames(), env)
         return self
@@ -180,10 +182,10 @@ class CausalResample:
 class _Bound:
     """A CausalResample bound to one dataset and one simulator scene (one per process)."""
 
-    def __init__(self, transform: CausalResample, episodes: EpisodeSet, env: TaskEnv | None) -> None:
+    def __init__(self, transform: CausalResample, episodes: EpisodeSet, env: ControlledEnv | None) -> None:
         self.transform = transform
         self.episodes = episodes
-        self.env = env or TaskEnv(task_from_env_args(episodes.meta.env_args))
+        self.env = env or make_env(episodes, options=transform.sim)
         t = transform
         self.phases = segment(
             episodes, source=t.phases, min_steps=t.debounce_steps, signals=t.phase_signals or None

@@ -22,9 +22,8 @@ from ..episodes import EpisodeSet
 from ..retarget.generate import RetargetConfig, Retargeter, Trial
 from ..retarget.phase_subtasks import add_phase_signals, infer_phase_subtasks
 from ..retarget.sources import load_sources
-from ..sim.env import TaskEnv
+from ..sim.boundary import SimOptions, make_env
 from ..sim.scene import Scene
-from ..sim.tasks import task_from_env_args
 from ..sim.tasks.base import Subtask
 
 
@@ -52,6 +51,7 @@ class SE3Retarget:
         subtasks: tuple[Subtask, ...] | str | None = None,
         pose_sampler: Callable[[Scene, np.random.Generator], None] | None = None,
         max_attempts: int | None = None,
+        sim: SimOptions | None = None,
         **config: Any,
     ) -> None:
         """`num_demos` successful demos (mode 'successes', MimicGen's guarantee mode) or `num_demos`
@@ -74,6 +74,7 @@ class SE3Retarget:
         self.pose_sampler = pose_sampler
         self.keeps_sources = False  # like MimicGen, the generated demos replace their sources
         self.max_attempts = max_attempts or 20 * num_demos
+        self.sim = sim  # how to build the simulator of a recorded dataset (asset roots, overrides)
         self.retarget = RetargetConfig(**config)
 
     def config(self) -> dict[str, Any]:
@@ -96,22 +97,21 @@ class SE3Retarget:
 
     def retargeter(self, episodes: EpisodeSet) -> Retargeter:
         """A Retargeter over the episodes in this process (its own MuJoCo scene)."""
-        task = task_from_env_args(episodes.meta.env_args)
         kind = self.action_kind or episodes.meta.action_space.kind
-        env = TaskEnv(task, action_kind=kind)
+        env = make_env(episodes, action_kind=kind, options=self.sim)
         source_env = (
             env
             if kind == episodes.meta.action_space.kind
-            else TaskEnv(task, action_kind=episodes.meta.action_space.kind)
+            else make_env(episodes, options=self.sim)
         )
         sources = load_sources(episodes, source_env)
-        if self.subtasks == "phases":
+        if self.subtasks == "phases" or (self.subtasks is None and not env.subtasks):
             phases = segment(episodes)
             subtasks = infer_phase_subtasks(_comparable(episodes, phases), phases, source_env.scene)
             add_phase_signals(sources, phases)
             sources = [s for s in sources if s.name in phases.comparable]
         else:
-            subtasks = self.subtasks or task.subtasks
+            subtasks = self.subtasks or env.subtasks
         return Retargeter(env, sources, subtasks, self.retarget, pose_sampler=self.pose_sampler)
 
     def generate(
@@ -156,7 +156,7 @@ class SE3Retarget:
         for j, ep in enumerate(demos):
             ep.name = f"demo_{j}"
         causes = Counter(("success" if t.success else t.cause) for t in trials)
-        meta = TaskEnv(task_from_env_args(episodes.meta.env_args), action_kind=self._kind(episodes)).meta()
+        meta = make_env(episodes, action_kind=self._kind(episodes), options=self.sim).meta()
         meta.cameras = episodes.meta.cameras
         report = GenerationReport(len(trials), len(demos), dict(causes), self._kind(episodes))
         return EpisodeSet(demos, meta), report

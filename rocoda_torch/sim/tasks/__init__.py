@@ -20,7 +20,22 @@ def make_task(name: str, **config) -> Task:
     return cls(**config)
 
 
-__all__ = ["DEFAULT_TASK", "TASKS", "Placement", "Subtask", "Task", "make_task", "task_from_env_args"]
+__all__ = [
+    "DEFAULT_TASK",
+    "TASKS",
+    "Placement",
+    "Subtask",
+    "Task",
+    "is_builtin",
+    "make_task",
+    "task_from_env_args",
+]
+
+
+def is_builtin(env_args: dict) -> bool:
+    """Whether `env_args` (as `TaskEnv.meta` writes them) name a built-in task."""
+    kwargs = env_args.get("env_kwargs", {}) if isinstance(env_args, dict) else {}
+    return isinstance(kwargs, dict) and kwargs.get("task") in TASKS
 
 
 def task_from_env_args(env_args: dict) -> Task:

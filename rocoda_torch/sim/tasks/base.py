@@ -5,16 +5,13 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..env import ControlledEnv
+from ..expert import Expert
 from ..mjcf import TABLE_TOP
 from ..scene import Scene
-
-if TYPE_CHECKING:
-    from ..env import TaskEnv
-    from ..expert import Expert
 
 
 @dataclass(frozen=True)
@@ -81,7 +78,7 @@ class Task(ABC):
         """Whether the task is done at the current state."""
 
     @abstractmethod
-    def make_expert(self, env: TaskEnv, rng: np.random.Generator) -> Expert:
+    def make_expert(self, env: ControlledEnv, rng: np.random.Generator) -> Expert:
         """A scripted policy for one episode starting from the env's current state."""
 
     def place_objects(self, scene: Scene, rng: np.random.Generator, max_tries: int = 1000) -> None:

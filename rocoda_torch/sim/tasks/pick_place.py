@@ -134,7 +134,7 @@ def grasped(scene: Scene, obj: str = TARGET, lift: float = 0.01) -> bool:
     """Both fingers touch `obj` and it is at least `lift` above its resting height on the table."""
     obj_geoms = scene.entity_geoms(obj)
     touching = all(
-        scene.geoms_in_contact(scene.body_geoms(f), obj_geoms) for f in scene.arm_names[ARM].finger_bodies
+        scene.geoms_in_contact(scene.body_geoms(f), obj_geoms) for f in scene.arm_specs[ARM].finger_bodies
     )
     pos, _ = scene.object_pose(obj)
     return bool(touching and pos[2] > TABLE_TOP + BY_NAME[obj].half_height + lift)

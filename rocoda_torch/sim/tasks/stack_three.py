@@ -48,7 +48,7 @@ def on_top(scene: Scene, upper: str, lower: str, half: float = HALF) -> bool:
 
 def grasped(scene: Scene, arm: str, obj: str, lift: float = 0.01) -> bool:
     """Both fingers touch `obj` and it is off the table by `lift`."""
-    names = scene.arm_names[arm]
+    names = scene.arm_specs[arm]
     obj_geoms = scene.entity_geoms(obj)
     touching = all(scene.geoms_in_contact(scene.body_geoms(f), obj_geoms) for f in names.finger_bodies)
     pos, _ = scene.object_pose(obj)

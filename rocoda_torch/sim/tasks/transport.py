@@ -92,7 +92,7 @@ def agentview_xml() -> str:
 def fingers_on(scene: Scene, arm: str, obj: str) -> bool:
     obj_geoms = scene.entity_geoms(obj)
     return all(
-        scene.geoms_in_contact(scene.body_geoms(f), obj_geoms) for f in scene.arm_names[arm].finger_bodies
+        scene.geoms_in_contact(scene.body_geoms(f), obj_geoms) for f in scene.arm_specs[arm].finger_bodies
     )
 
 
@@ -114,7 +114,7 @@ def inside_bin(scene: Scene, obj: str, bin_name: str) -> bool:
 
 
 def touched_by_arm(scene: Scene, obj: str) -> bool:
-    return any(scene.in_contact(arm, obj) for arm in scene.arm_names)
+    return any(scene.in_contact(arm, obj) for arm in scene.arm_specs)
 
 
 # ---- the task --------------------------------------------------------------------------------------

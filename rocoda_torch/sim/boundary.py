@@ -1,0 +1,60 @@
+"""The simulator boundary: one function makes the simulator for a set of episodes.
+
+Every stage that needs physics or pixels (CausalResample, SE3Retarget, the Dataset's rendering) asks
+`make_env` and talks to the `ControlledEnv` it returns: state get/set in the source's flat layout, entity
+and end-effector poses, contacts, signals and success, rendering of named cameras, action encoding and
+stepping. Two implementations:
+
+- a built-in task (`TaskEnv`) when the episodes' `env_args` name one (files `rocoda` itself wrote);
+- the recorded model of each demo's `model_file` (`ModelFileEnv`) for robosuite, MimicGen, LIBERO and
+  robomimic files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from ..episodes import EpisodeSet
+from .env import ControlledEnv
+from .task_env import TaskEnv
+from .tasks import is_builtin, task_from_env_args
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """How to build the simulator of a recorded dataset (ignored for the built-in tasks): folders its
+    assets may be read from (besides ROCODA_ASSET_ROOTS and installed robosuite / LIBERO), and overrides
+    of what robosuite's naming would find (`arms`: entity name -> ArmSpec, `objects`: name -> body).
+    Picklable, so worker processes build the same simulator."""
+
+    asset_roots: tuple[str, ...] = ()
+    arms: dict[str, Any] | None = None
+    objects: dict[str, str] | None = None
+
+
+def make_env(
+    episodes: EpisodeSet, *, action_kind: str | None = None, options: SimOptions | None = None
+) -> ControlledEnv:
+    """The simulator for `episodes` (see the module docstring); `action_kind` defaults to the episodes'."""
+    meta = episodes.meta
+    kind = action_kind or meta.action_space.kind
+    if is_builtin(meta.env_args):
+        return TaskEnv(task_from_env_args(meta.env_args), action_kind=kind)
+    from .model_env import ModelFileEnv
+
+    opts = options or SimOptions()
+    return ModelFileEnv(
+        episodes,
+        action_kind=kind,
+        asset_roots=list(opts.asset_roots) or None,
+        arms=opts.arms,
+        objects=opts.objects,
+    )
+
+
+def needs_model_file(episodes: EpisodeSet) -> bool:
+    return not is_builtin(episodes.meta.env_args)
+
+
+__all__ = ["SimOptions", "make_env", "needs_model_file"]
