@@ -12,7 +12,7 @@ demo: setup
 	$(VENV)/bin/rocoda demo
 
 test: setup
-	$(VENV)/bin/python -m pytest -q
+	ROCODA_REQUIRE_ROBOSUITE=1 $(VENV)/bin/python -m pytest -q
 
 bench: setup
 	$(VENV)/bin/python benchmarks/sim_speed.py --quick

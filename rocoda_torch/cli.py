@@ -1,4 +1,5 @@
-"""The `rocoda` command: `rocoda inspect FILE [--json]`, `rocoda demo [...]`, `rocoda --version`.
+"""The `rocoda` command: `rocoda inspect FILE [--json]`, `rocoda demo [...]`, `rocoda augment SRC --out DST
+[...]`, `rocoda --version`.
 
 User errors (a malformed dataset) print one line, `rocoda: error: <message>`, and exit with status 2.
 """
@@ -42,7 +43,40 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(handler=_demo)
+
+    augment = commands.add_parser(
+        "augment", help="run SE3Retarget / CausalResample on a dataset and write a robomimic file"
+    )
+    augment.add_argument("source", metavar="SRC")
+    augment.add_argument("--out", required=True, metavar="DST")
+    augment.add_argument(
+        "--se3", type=_non_negative_int, default=0, metavar="N", help="SE3Retarget to N demos"
+    )
+    augment.add_argument(
+        "--causal", type=_non_negative_int, default=0, metavar="K", help="K counterfactuals per demo"
+    )
+    augment.add_argument("--render", default="", metavar="CAM,...", help="render these cameras into the file")
+    augment.add_argument("--size", type=_positive_int, default=84, metavar="S", help="rendered image size")
+    augment.add_argument("--workers", type=_non_negative_int, default=0, metavar="W")
+    augment.add_argument("--seed", type=int, default=0)
+    augment.add_argument(
+        "--asset-root",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="a folder the source's model files may read assets from (repeatable)",
+    )
+    augment.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
+    augment.add_argument("--quiet", action="store_true")
+    augment.set_defaults(handler=_augment)
     return parser
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be at least 0, got {value}")
+    return value
 
 
 def _positive_int(text: str) -> int:
@@ -59,15 +93,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help, --version and usage errors: return their status instead of exiting
         return int(exc.code or 0) if not isinstance(exc.code, str) else EXIT_USAGE
     from .io import DatasetError
+    from .sim.model_env import RecordedSceneError
+    from .sim.model_file import ModelFileError
+    from .sim.robosuite_names import NamingError
 
     try:
         return args.handler(args)
-    except DatasetError as exc:
+    except (DatasetError, ModelFileError, RecordedSceneError, NamingError, FileExistsError) as exc:
         print(f"rocoda: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("rocoda: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # The reader went away (`rocoda inspect FILE | head`): end quietly, as command-line tools do.
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 def _inspect(args: argparse.Namespace) -> int:
@@ -90,6 +134,28 @@ def _demo(args: argparse.Namespace) -> int:
         num_generated=args.num_generated,
         num_workers=args.workers,
     )
+    return 0
+
+
+def _augment(args: argparse.Namespace) -> int:
+    from .augment import augment
+    from .sim.boundary import SimOptions
+
+    cameras = [c for c in args.render.split(",") if c]
+    summary = augment(
+        args.source,
+        args.out,
+        se3=args.se3,
+        causal=args.causal,
+        render=cameras,
+        size=args.size,
+        workers=args.workers,
+        seed=args.seed,
+        sim=SimOptions(asset_roots=tuple(args.asset_root)),
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+    )
+    print(json.dumps(summary, indent=2))
     return 0
 
 

@@ -48,7 +48,15 @@ if [ ! -f "$stamp" ]; then
   $PIP install -q --upgrade pip
   $PIP install -q $TORCH_PINS
   $PIP install -q -e ".[dev]"
+  # robosuite's asset files (meshes, textures) for scenes of robosuite / MimicGen / LIBERO datasets; its
+  # code needs mujoco 3.3.7 and is never imported here (robosuite itself lives in .venv-robosuite).
+  $PIP install -q --no-deps robosuite==1.5.2
   "$VENV/bin/python" -c "import torch, torchvision, kornia, mujoco, pytorch_kinematics, h5py; print('setup: ok, torch', torch.__version__, 'mujoco', mujoco.__version__)"
   rm -f "$VENV"/.rocoda-setup-*
   touch "$stamp"
+fi
+
+# robosuite itself, in its own environment: the tests let it judge the files rocoda writes.
+if [ "${ROCODA_SKIP_ROBOSUITE:-0}" != "1" ]; then
+  bash scripts/setup_robosuite_venv.sh
 fi

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from ..episodes import DatagenInfo, Episode, Provenance
-from ..sim.task_env import TaskEnv
+from ..sim.env import ControlledEnv
 from .phases import PhaseTable
 from .resample import Counterfactual
 
@@ -16,7 +16,7 @@ from .resample import Counterfactual
 def counterfactual_episode(
     source: Episode,
     cf: Counterfactual,
-    env: TaskEnv,
+    env: ControlledEnv,
     phases: PhaseTable,
     *,
     name: str,

@@ -250,11 +250,29 @@ class CounterfactualSampler:
             for t, dt in zip(ends, dframes, strict=True):
                 state = self.states[source][t].copy()
                 state[idx] = self.states[donor][dt][idx]
-                verdict = self.validator.settles(state, sorted(p))
+                verdict = self.validator.settles(state, self._at_rest_in(donor, int(dt), sorted(p)))
                 if not verdict.ok:
                     break
             self._settle_cache[key] = verdict
         return verdict
+
+    def _at_rest_in(self, donor: str, t: int, objects: Sequence[str]) -> list[str]:
+        """The objects that the donor's own recording shows staying put after frame t (over the settle
+        check's duration): only those must stay put in the counterfactual. An object a recording shows
+        falling (robosuite spawns objects above the table) is not expected to rest."""
+        states = self.states[donor]
+        dt = np.median(np.diff(states[:, 0])) if len(states) > 1 else 0.0
+        settle_time = self.validator.settle_steps * self.scene.model.opt.timestep
+        ahead = min(len(states) - 1, t + (max(1, int(np.ceil(settle_time / dt))) if dt > 0 else 1))
+        out = []
+        for name in objects:
+            qp = self.scene.object_qpos_slice(name)
+            moved = np.linalg.norm(
+                states[ahead, 1 + qp.start : 1 + qp.start + 3] - states[t, 1 + qp.start : 1 + qp.start + 3]
+            )
+            if moved <= self.validator.settle_tol:
+                out.append(name)
+        return out
 
 
 def _frame_index(segments: list[Segment]) -> np.ndarray:

@@ -51,10 +51,23 @@ class CounterfactualValidator:
         # Position actuators on joints hold the arm where it is during a settle.
         # Entities with a state (arms, objects); fixtures and the world (the last entry) have none.
         self._stateful = np.array([e.kind != "fixture" for e in scene.entities] + [False])
+        # Position servos hold their joints where they are; torque-driven arms (robosuite's motors) are
+        # held kinematically instead, their joints put back after every physics step.
+        servo_joints = set()
+        pinned_q, pinned_v = [], []
+        for spec in scene.arm_specs.values():
+            ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in spec.joints]
+            if spec.drive == "torque":
+                pinned_q += [int(m.jnt_qposadr[j]) for j in ids]
+                pinned_v += [int(m.jnt_dofadr[j]) for j in ids]
+            else:
+                servo_joints.update(ids)
+        self._pinned_q, self._pinned_v = np.array(pinned_q, dtype=int), np.array(pinned_v, dtype=int)
         self._held = [
             (a, int(m.jnt_qposadr[m.actuator_trnid[a, 0]]))
             for a in range(m.nu)
             if m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+            and (int(m.actuator_trnid[a, 0]) in servo_joints or not _is_motor(m, a))
         ]
 
     def contacts_ok(self, state: np.ndarray, labels: np.ndarray) -> Verdict:
@@ -94,9 +107,39 @@ class CounterfactualValidator:
         for a, q in self._held:
             d.ctrl[a] = d.qpos[q]
         before = {n: d.qpos[scene.object_qpos_slice(n)][:3].copy() for n in resting}
-        mujoco.mj_step(m, d, nstep=self.settle_steps)
+        if len(self._pinned_q):
+            q_pinned = d.qpos[self._pinned_q].copy()
+            for _ in range(self.settle_steps):
+                mujoco.mj_step(m, d)
+                d.qpos[self._pinned_q] = q_pinned
+                d.qvel[self._pinned_v] = 0.0
+        else:
+            mujoco.mj_step(m, d, nstep=self.settle_steps)
         for name in resting:
             moved = float(np.linalg.norm(d.qpos[scene.object_qpos_slice(name)][:3] - before[name]))
             if moved > self.settle_tol:
                 return Verdict(False, UNSETTLED, f"{name} moved {1000 * moved:.1f} mm")
         return VALID
+
+
+def _is_motor(m: mujoco.MjModel, a: int) -> bool:
+    return int(m.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_NONE)
+
+
+def recorded_penetration(scene: Scene, episodes, stride: int = 2) -> float:
+    """The deepest an object sinks into a fixture or the world in the source demos (every `stride`-th
+    state): contacts as soft as the recorded model's are no deeper in a counterfactual than in the data
+    itself (a robosuite cube lands ~2 mm deep in the first steps of a demo)."""
+    objects = np.array([e.kind == "object" for e in scene.entities] + [False])
+    static = np.array([e.kind == "fixture" for e in scene.entities] + [True])  # the last entry: the world
+    deepest = 0.0
+    for ep in episodes:
+        for state in np.asarray(ep.states)[::stride]:
+            pairs = scene.detect_contacts(state)
+            if len(pairs) == 0:
+                continue
+            e1, e2, depth = pairs[:, 0].astype(int), pairs[:, 1].astype(int), pairs[:, 2]
+            mixed = (objects[e1] & static[e2]) | (objects[e2] & static[e1])
+            if mixed.any():
+                deepest = max(deepest, float(depth[mixed].max()))
+    return deepest

@@ -18,9 +18,9 @@ import numpy as np
 
 from ..episodes import DatagenInfo, Episode, Provenance
 from ..geometry import matrix_to_axis_angle
+from ..sim.env import ControlledEnv
 from ..sim.kinematics import ArmKinematics
 from ..sim.scene import Scene
-from ..sim.task_env import TaskEnv
 from ..sim.tasks.base import Subtask
 from .poses import bridge_steps, interpolate, pose_distance, symmetric_transform, transform_path
 from .sources import SourceDemo, subtask_bounds
@@ -44,7 +44,9 @@ class RetargetConfig:
     interp_rot_speed: float = 0.15  # radians per step at most while bridging
     action_noise: float = 0.05  # std of Gaussian noise on normalised delta actions (not the gripper)
     grace_steps: int = 15  # steps after a segment ends for its subtask signal to turn on
-    require_final_success: bool = False  # True: the task must hold at the last step, not just once
+    # A kept trial must still succeed at its last state (a tower knocked over after it stood is a failure);
+    # False keeps MimicGen's rule, success at any step.
+    require_final_success: bool = True
     final_hold_steps: int = 5  # steps holding the last pose after the last segment, for the task to settle
     max_steps_factor: float = 2.0  # a trial may run this many times the longest source demo
 
@@ -85,7 +87,7 @@ class _ArmState:
 class Retargeter:
     def __init__(
         self,
-        env: TaskEnv,
+        env: ControlledEnv,
         sources: list[SourceDemo],
         subtasks: tuple[Subtask, ...],
         config: RetargetConfig,
@@ -445,7 +447,9 @@ class _Record:
         self.states, self.actions, self.eef, self.targets = [], [], [], []
         self.signals: dict[str, list[bool]] = {}
 
-    def before(self, env: TaskEnv, action: np.ndarray, targets: np.ndarray, signals: dict[str, bool]) -> None:
+    def before(
+        self, env: ControlledEnv, action: np.ndarray, targets: np.ndarray, signals: dict[str, bool]
+    ) -> None:
         """Row t: the state action t is taken in, with its signals (as recorded expert demos have them)."""
         self.states.append(env.get_state())
         self.actions.append(action)
@@ -454,7 +458,7 @@ class _Record:
         for k, v in signals.items():
             self.signals.setdefault(k, []).append(v)
 
-    def episode(self, env: TaskEnv, name: str, segments: list[dict], seed: int, trial: int) -> Episode:
+    def episode(self, env: ControlledEnv, name: str, segments: list[dict], seed: int, trial: int) -> Episode:
         states = np.asarray(self.states)
         actions = np.asarray(self.actions)
         eef = np.asarray(self.eef)
@@ -481,6 +485,7 @@ class _Record:
             dones=dones,
             obs=env.observations_of(states, eef),
             datagen=datagen,
+            attrs=env.episode_attrs(),
             provenance=Provenance(
                 source_file="",
                 source_demo=",".join(dict.fromkeys(s["source"] for s in segments)),

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..episodes import Episode, EpisodeSet
+from ..sim.env import ControlledEnv
 from ..sim.kinematics import ArmKinematics
-from ..sim.task_env import TaskEnv
 from ..sim.tasks.base import Subtask
 
 
@@ -36,7 +36,7 @@ def _per_arm(poses: np.ndarray | None) -> np.ndarray | None:
     return poses[:, None] if poses.ndim == 3 else poses
 
 
-def load_sources(episodes: EpisodeSet, env: TaskEnv) -> list[SourceDemo]:
+def load_sources(episodes: EpisodeSet, env: ControlledEnv) -> list[SourceDemo]:
     """Read every episode, filling what datagen_info lacks: end-effector poses by forward kinematics of the
     recorded joint states, target poses from the actions (joint targets through FK, delta actions applied
     to the recorded pose)."""
@@ -65,11 +65,11 @@ def load_sources(episodes: EpisodeSet, env: TaskEnv) -> list[SourceDemo]:
     return out
 
 
-def _arm_joints(ep: Episode, env: TaskEnv, arm: str) -> np.ndarray:
+def _arm_joints(ep: Episode, env: ControlledEnv, arm: str) -> np.ndarray:
     return np.asarray(ep.states)[:, 1 + env.controllers[arm].qpos_idx]
 
 
-def _gripper(ep: Episode, env: TaskEnv) -> np.ndarray:
+def _gripper(ep: Episode, env: ControlledEnv) -> np.ndarray:
     dg = ep.datagen
     if dg is not None and dg.gripper_action is not None:
         g = np.asarray(dg.gripper_action, dtype=np.float64).reshape(len(ep), -1)
@@ -79,7 +79,7 @@ def _gripper(ep: Episode, env: TaskEnv) -> np.ndarray:
     return np.asarray(ep.actions)[:, [i * k + k - 1 for i in range(len(env.arms))]]
 
 
-def _targets_from_actions(ep: Episode, env: TaskEnv, eef: np.ndarray, kin) -> np.ndarray:
+def _targets_from_actions(ep: Episode, env: ControlledEnv, eef: np.ndarray, kin) -> np.ndarray:
     from ..geometry import axis_angle_to_matrix
 
     actions = np.asarray(ep.actions, dtype=np.float64)

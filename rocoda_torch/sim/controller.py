@@ -70,6 +70,14 @@ def axis_angle_between(R_from: np.ndarray, R_to: np.ndarray) -> np.ndarray:
     return w
 
 
+def _full_mass(m: mujoco.MjModel, d: mujoco.MjData, out: np.ndarray) -> None:
+    """The dense joint-space inertia matrix (mujoco 4 takes the data, mujoco 3 its sparse qM)."""
+    if hasattr(d, "qM"):
+        mujoco.mj_fullM(m, out, d.qM)
+    else:
+        mujoco.mj_fullM(m, d, out)
+
+
 class ArmController:
     """Turns one arm's action slice into actuator commands (see the module docstring for the two drives).
 
@@ -203,7 +211,7 @@ class ArmController:
         m, d = self.scene.model, self.scene.data
         dof = self.dof_idx
         q, qd = d.qpos[self.qpos_idx], d.qvel[dof]
-        mujoco.mj_fullM(m, self._mass, d.qM)
+        _full_mass(m, d, self._mass)
         M = self._mass[np.ix_(dof, dof)]
         bias = d.qfrc_bias[dof]
         if self.joint_goal is not None:

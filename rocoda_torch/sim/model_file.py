@@ -91,8 +91,19 @@ def load_model(xml: str, roots: Sequence[Path] | None = None, *, where: str = "m
             model = mujoco.MjModel.from_xml_string(prepared)
         except ValueError as e:
             raise ModelFileError(f"{where}: MuJoCo cannot compile the model: {e}") from None
+        match_recording_physics(model)
         _model_cache[key] = model
     return model
+
+
+def match_recording_physics(model: mujoco.MjModel) -> None:
+    """Step as the MuJoCo 3.x the data was recorded with: MuJoCo 4 makes several contact points per
+    convex mesh pair by default (multi-CCD), which MuJoCo 3 did only when asked. robosuite's Robotiq 85
+    linkage is held together by such mesh contacts, so with them its fingers open wider and a replay
+    of the recorded actions no longer grasps."""
+    flag = getattr(mujoco.mjtDisableBit, "mjDSBL_MULTICCD", None)
+    if flag is not None:
+        model.opt.disableflags |= int(flag)
 
 
 def model_key(xml: str) -> str:

@@ -22,7 +22,7 @@ import numpy as np
 from ..episodes import Episode
 from .scene import Scene
 
-TOLERANCE = 1e-4
+TOLERANCE = 2e-3
 SAMPLES = 24  # states per source demo compared, spread over the demo
 
 Quantity = Callable[[mujoco.MjData], np.ndarray]

@@ -15,6 +15,7 @@ graphs and raises on a bad spec, before anything is drawn.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -27,7 +28,7 @@ from ..causal.graphs import CausalGraphs, infer_graphs, stateful_entities
 from ..causal.output import counterfactual_episode
 from ..causal.phases import PhaseTable, segment
 from ..causal.resample import CounterfactualSampler, RejectionStats
-from ..causal.validate import CounterfactualValidator
+from ..causal.validate import CounterfactualValidator, recorded_penetration
 from ..episodes import Episode, EpisodeSet
 from ..sim.boundary import SimOptions, make_env
 from ..sim.env import ControlledEnv
@@ -184,8 +185,11 @@ class _Bound:
 
     def __init__(self, transform: CausalResample, episodes: EpisodeSet, env: ControlledEnv | None) -> None:
         self.transform = transform
-        self.episodes = episodes
         self.env = env or make_env(episodes, options=transform.sim)
+        # The simulator says what the entities are (a recorded file's metadata may not name its arms).
+        meta = dataclasses.replace(episodes.meta, entities=self.env.scene.entities)
+        episodes = EpisodeSet(list(episodes), meta, path=episodes.path)
+        self.episodes = episodes
         t = transform
         self.phases = segment(
             episodes, source=t.phases, min_steps=t.debounce_steps, signals=t.phase_signals or None
@@ -199,9 +203,11 @@ class _Bound:
             self.graphs = CausalGraphs.declared(
                 t.spec, stateful_entities(episodes.meta), self.phases.arms, self.phases.counts
             )
+        # A counterfactual may sink into fixtures as deep as the recorded data does, no deeper.
+        self.penetration_tol = max(t.penetration_tol, recorded_penetration(self.env.scene, episodes))
         validator = CounterfactualValidator(
             self.env.scene,
-            penetration_tol=t.penetration_tol,
+            penetration_tol=self.penetration_tol,
             settle_steps=t.settle_steps,
             settle_tol=t.settle_tol,
         )

@@ -1,0 +1,148 @@
+"""`rocoda augment`: the episode stages as a command, for users who want files rather than a Dataset
+(MimicGen's generate step).
+
+SRC (a robomimic / MimicGen / robosuite / LIBERO file, or one `rocoda` wrote) -> SE3Retarget to N new
+demos (they replace the sources, as MimicGen's do) -> CausalResample, K counterfactuals of each demo
+(kept beside them; a draw that resampled nothing is dropped) -> DST, a robomimic file that robomimic,
+robosuite and MimicGen read back: per-demo `model_file`, `states` in the source's flat layout, actions
+in the source's convention, `datagen_info`, the source's env_args and each demo's provenance. With
+`--render`, every demo's frames are rendered for those cameras (upright, robomimic's convention);
+without it the file holds no frames (a Dataset renders them). Low-dimensional observation keys are the
+ones every demo has: the source's keys that the simulator can recompute at new states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .episodes import Episode, EpisodeSet
+from .io.robomimic import read_robomimic, write_robomimic
+from .progress import Progress
+from .sim.boundary import SimOptions, make_env
+
+
+def augment(
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    se3: int = 0,
+    causal: int = 0,
+    render: Sequence[str] = (),
+    size: int = 84,
+    workers: int = 0,
+    seed: int = 0,
+    sim: SimOptions | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Run the stages asked for and write DST; returns a summary (demos per stage, success rates)."""
+    from .transforms import CausalResample, SE3Retarget
+
+    out = Path(out)
+    if out.exists() and (out.is_dir() or not overwrite):
+        raise FileExistsError(
+            f"{out} exists; choose another --out" + ("" if out.is_dir() else " or pass --overwrite")
+        )
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"{out.parent} is not a directory (the folder of --out)")
+    if se3 < 0 or causal < 0 or size < 1:
+        raise ValueError(f"--se3 and --causal must be >= 0 and --size >= 1, got {se3}, {causal}, {size}")
+    episodes = read_robomimic(source)
+    summary: dict[str, Any] = {"source": os.fspath(source), "source_demos": len(episodes)}
+    current = episodes.without_frames()
+    if se3:
+        bar = Progress("SE3Retarget", progress)
+        current, report = SE3Retarget(se3, sim=sim).generate(
+            current, seed=seed, num_workers=workers, progress=bar.update
+        )
+        bar.close()
+        summary["se3"] = {
+            "attempts": report.attempts,
+            "successes": report.successes,
+            "success_rate": round(report.success_rate, 4),
+            "causes": report.causes,
+        }
+    if causal:
+        bar = Progress("CausalResample", progress)
+        transform = CausalResample(num_per_episode=causal, sim=sim)
+        cfs, stats = transform.generate(current, seed=seed, num_workers=workers, progress=bar.update)
+        bar.close()
+        # A draw that resampled nothing is its source again: not a new demo.
+        new = [e for e in cfs if e.provenance.params.get("assignments")]
+        current = EpisodeSet([*current, *new], current.meta, path=current.path)
+        summary["causal"] = {
+            "counterfactuals": len(new),
+            "unchanged_dropped": len(cfs) - len(new),
+            **_stats(stats),
+        }
+    current = _common_obs(current)
+    if render:
+        current = _render(current, list(render), size, sim, progress)
+    current = _renamed(current, episodes)
+    write_robomimic(current, out)
+    summary.update(out=os.fspath(out), demos=len(current), samples=current.total_samples)
+    return summary
+
+
+def _stats(stats) -> dict[str, int]:
+    return {
+        "draws": int(sum(stats.draws.values())),
+        "accepted": int(sum(stats.accepted.values())),
+        "kept_from_source": int(sum(stats.kept.values())),
+    }
+
+
+def _common_obs(episodes: EpisodeSet) -> EpisodeSet:
+    """Every demo with the low-dimensional keys that all demos have (new demos lack the recorded keys
+    that cannot be recomputed at their states)."""
+    keys = None
+    for e in episodes:
+        mine = {k for k, v in e.obs.items() if np.ndim(v) < 3}
+        keys = mine if keys is None else keys & mine
+    out = [
+        dataclasses.replace(e, obs={k: v for k, v in e.obs.items() if k in keys}, next_obs={})
+        for e in episodes
+    ]
+    return EpisodeSet(out, episodes.meta, path=episodes.path)
+
+
+def _render(
+    episodes: EpisodeSet, cameras: list[str], size: int, sim: SimOptions | None, progress: bool
+) -> EpisodeSet:
+    env = make_env(episodes, options=sim)
+    unknown = [c for c in cameras if c not in env.scene.cameras]
+    if unknown:
+        raise KeyError(f"--render: cameras {unknown} are not in the scene; it has {list(env.scene.cameras)}")
+    bar = Progress("rendering", progress)
+    out = []
+    for e in episodes:
+        states = np.asarray(e.states)
+        frames = {c: np.empty((len(states), size, size, 3), np.uint8) for c in cameras}
+        for t, state in enumerate(states):
+            env.scene.set_pose_state(state)
+            for c in cameras:
+                env.scene.render(c, size, size, out=frames[c][t])
+        bar.update(1)
+        out.append(dataclasses.replace(e, obs={**e.obs, **{f"{c}_image": f for c, f in frames.items()}}))
+    bar.close()
+    meta = dataclasses.replace(episodes.meta, cameras=tuple(cameras))
+    return EpisodeSet(out, meta, path=episodes.path)
+
+
+def _renamed(episodes: EpisodeSet, source: EpisodeSet) -> EpisodeSet:
+    """Demos named demo_0, demo_1, ... (robomimic's convention), each keeping its source's provenance
+    file name; the source's env_args are kept so robosuite rebuilds the same environment."""
+    out: list[Episode] = []
+    for i, e in enumerate(episodes):
+        prov = dataclasses.replace(
+            e.provenance, source_file=e.provenance.source_file or os.fspath(source.path)
+        )
+        out.append(dataclasses.replace(e, name=f"demo_{i}", provenance=prov))
+    meta = dataclasses.replace(episodes.meta, env_args=source.meta.env_args)
+    return EpisodeSet(out, meta, attrs=source.attrs, file_attrs=source.file_attrs)

@@ -1,0 +1,251 @@
+"""Files recorded by robosuite 1.5.2 itself (tests/fixtures/robosuite, made by
+scripts/record_robosuite_fixture.py): served as recorded, simulated from their own model_file, augmented,
+and checked with plain MuJoCo calls and, where its environment is installed, by robosuite itself."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import h5py
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from rocoda_torch.cli import main
+from rocoda_torch.datasets import AugmentedDemoDataset
+from rocoda_torch.io import read_robomimic
+from rocoda_torch.sim.boundary import make_env
+from rocoda_torch.sim.model_file import asset_roots, prepare_xml
+from rocoda_torch.transforms import CausalResample, SE3Retarget
+
+FIXTURES = Path(__file__).parent / "fixtures" / "robosuite"
+FILES = {"panda": FIXTURES / "stack_panda.hdf5", "ur5e": FIXTURES / "stack_ur5e.hdf5"}
+ROOT = Path(__file__).resolve().parents[1]
+ROBOSUITE_PYTHON = Path(os.environ.get("ROBOSUITE_VENV", ROOT / ".venv-robosuite")) / "bin" / "python"
+
+
+@pytest.fixture(scope="module", params=sorted(FILES))
+def recorded(request):
+    return request.param, read_robomimic(FILES[request.param])
+
+
+@pytest.fixture(scope="module")
+def envs():
+    return {name: make_env(read_robomimic(path)) for name, path in FILES.items()}
+
+
+def plain_model(path: Path) -> mujoco.MjModel:
+    """The recorded model compiled by plain MuJoCo (asset paths re-pointed to this machine's install),
+    stepping as the MuJoCo 3 it was recorded with (one contact per convex mesh pair)."""
+    with h5py.File(path, "r") as f:
+        xml = f["data/demo_0"].attrs["model_file"]
+    model = mujoco.MjModel.from_xml_string(prepare_xml(xml, asset_roots()))
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
+    return model
+
+
+def test_plain_dataset_serves_the_recorded_frames_and_obs_upright(recorded):
+    name, _ = recorded
+    ds = AugmentedDemoDataset(
+        FILES[name],
+        [],
+        cameras=["agentview", "robot0_eye_in_hand"],
+        obs_horizon=2,
+        action_horizon=4,
+        progress=False,
+    )
+    assert ds.frame_source == "recorded" and ds._flipped  # robosuite's raw frames are upside down
+    with h5py.File(FILES[name], "r") as f:
+        for index in (0, 5, len(ds) - 1):
+            item = ds[index]
+            ep = f[f"data/{item['episode']}"]
+            t = item["t"]
+            frames = np.clip(np.arange(t - 1, t + 1), 0, None)
+            for cam in ("agentview", "robot0_eye_in_hand"):
+                raw = ep[f"obs/{cam}_image"][()][frames][:, ::-1]  # flipped upright, by hand
+                got = (item["images"][cam] * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+                assert np.array_equal(got, raw)
+            for key in ("robot0_eef_pos", "object", "robot0_joint_pos"):
+                assert np.allclose(item["obs"][key].numpy(), ep[f"obs/{key}"][()][frames], atol=1e-6)
+            assert torch.equal(item["obs_is_pad"], torch.tensor([t == 0, False]))
+
+
+def test_rerender_matches_recorded_frames(recorded, envs):
+    """A re-render of recorded states against robosuite's own frames. MuJoCo 3.3.7 (robosuite's) with
+    these settings gives 0.0-0.5 grey levels; MuJoCo 4 samples the textured floor plane differently at
+    grazing angles (about 25 levels on its pixels), so the floor is measured apart: everything else stays
+    within one grey level, and the whole frame within two (docs/external.md)."""
+    name, episodes = recorded
+    env = envs[name]
+    floor = env.model.geom("floor").id
+    ep = episodes[0]
+    for cam in ("agentview", "robot0_eye_in_hand"):
+        whole, off_floor = [], []
+        for t in np.linspace(0, len(ep) - 1, 6).astype(int):
+            env.scene.set_pose_state(np.asarray(ep.states)[t])
+            render = env.scene.render(cam, 84, 84).astype(np.float64)[::-1]
+            seg = env.scene.render(cam, 84, 84, segmentation=True)[::-1, :, 0]
+            diff = np.abs(render - np.asarray(ep.obs[f"{cam}_image"][t], dtype=np.float64)).mean(axis=-1)
+            whole.append(diff.mean())
+            off_floor.append(diff[seg != floor].mean())
+        assert np.mean(off_floor) <= 1.0, (cam, off_floor)
+        assert np.mean(whole) <= 2.0, (cam, whole)
+
+
+def test_recorded_scene_is_understood(recorded, envs):
+    name, episodes = recorded
+    env = envs[name]
+    spec = env.scene.arm_specs["robot0"]
+    assert spec.drive == "torque" and spec.dof == (7 if name == "panda" else 6)
+    assert spec.tcp_site == "gripper0_right_grip_site"
+    assert set(env.objects) == {"cubeA", "cubeB"}
+    assert env.signal_agreement["grasp"] >= 0.95
+    assert [s.target for s in env.subtasks] == ["cubeA", "cubeB"]
+    for ep in episodes:  # every recorded demo ends stacked, so the learned success holds there ...
+        env.set_state(np.asarray(ep.states)[-1])
+        assert env.success()
+        env.set_state(np.asarray(ep.states)[0])  # ... and not at the start
+        assert not env.success()
+    # The recorded low-dim keys robosuite computes from positions are reproduced from the states (to a few
+    # mm where fast: robosuite reads body positions one physics substep behind the state it records).
+    ep = episodes[1]
+    values = env.recipes.compute(np.asarray(ep.states))
+    for key in ("robot0_eef_pos", "robot0_eef_quat", "object", "gripper_to_cubeA", "robot0_joint_pos_cos"):
+        recorded_key = np.asarray(ep.obs[key])
+        err = np.minimum(np.abs(values[key] - recorded_key), np.abs(values[key] + recorded_key))
+        assert np.percentile(err, 99) < 2e-3 and err.max() < 1e-2 and err.mean() < 2e-4, key
+    assert "robot0_joint_acc" in env.recipes.unexplained  # needs the dynamics: never faked
+
+
+def test_replay_of_recorded_actions_redoes_the_task(recorded, envs):
+    name, episodes = recorded
+    env = envs[name]
+    ep = episodes[0]
+    env.set_state(np.asarray(ep.states)[0])
+    for action in np.asarray(ep.actions):
+        env.step(action)
+    states = env.get_state()
+    # Checked from the state alone: cubeA sits on cubeB (their centres 0.02 + 0.025 m apart).
+    m = env.model
+    a = states[1:][env.scene.object_qpos_slice("cubeA")][:3]
+    b = states[1:][env.scene.object_qpos_slice("cubeB")][:3]
+    assert np.linalg.norm(a[:2] - b[:2]) < 0.02 and abs(a[2] - b[2] - 0.045) < 0.006, (a, b, m.nq)
+
+
+def test_causal_resample_on_a_recorded_file_passes_a_plain_physics_check(recorded):
+    name, episodes = recorded
+    transform = CausalResample(num_per_episode=2)
+    out, stats = transform.generate(episodes)
+    assert sum(stats.accepted.values()) > 0
+    model = plain_model(FILES[name])
+    data = mujoco.MjData(model)
+    body = {n: model.body(n).id for n in ("cubeA_main", "cubeB_main")}
+    robot = {b for b in range(model.nbody) if (model.body(b).name or "").startswith(("robot0_", "gripper0_"))}
+    changed = 0
+    for cf in out:
+        src = episodes[cf.provenance.source_demo]
+        moved = np.any(cf.states != np.asarray(src.states), axis=0)
+        arm = [
+            model.jnt_qposadr[model.joint(j).id]
+            for j in range(model.njnt)
+            if model.joint(j).name.startswith(("robot0_", "gripper0_"))
+        ]
+        assert not moved[1 + np.array(arm)].any()  # arms and fingers bit-identical
+        changed += bool(moved.any())
+        for a in cf.provenance.params["assignments"]:
+            for state in cf.states[a["start"] : a["end"]]:
+                data.qpos[:] = state[1 : 1 + model.nq]
+                mujoco.mj_forward(model, data)
+                for c in data.contact[: data.ncon]:
+                    b1, b2 = model.geom_bodyid[c.geom1], model.geom_bodyid[c.geom2]
+                    for obj in a["partition"]:
+                        ob = body[f"{obj}_main"]
+                        other = b2 if b1 == ob else b1 if b2 == ob else None
+                        if other is not None and c.dist < 0:  # touching, not merely within the margin
+                            assert other not in robot, f"{cf.name}: resampled {obj} touches the robot"
+                            assert -c.dist < 3e-3, f"{cf.name}: {obj} sinks {-c.dist * 1000:.1f} mm"
+    assert changed >= len(out) // 2
+
+
+def test_se3_retarget_on_a_recorded_file_makes_demos_that_stack(recorded):
+    _, episodes = recorded
+    out, report = SE3Retarget(3, max_attempts=12).generate(episodes)
+    assert report.successes == len(out) >= 1
+    env = make_env(episodes)
+    qa, qb = env.scene.object_qpos_slice("cubeA"), env.scene.object_qpos_slice("cubeB")
+    for ep in out:
+        assert ep.attrs["model_file"] == episodes[0].attrs["model_file"]
+        last = np.asarray(ep.states)[-1][1:]
+        a, b = last[qa][:3], last[qb][:3]
+        assert np.linalg.norm(a[:2] - b[:2]) < 0.025 and abs(a[2] - b[2] - 0.045) < 0.006  # on its top
+        # Replaying its actions from its first state in a fresh simulator ends stacked too.
+        env.set_state(np.asarray(ep.states)[0])
+        for action in np.asarray(ep.actions):
+            env.step(action)
+        end = env.get_state()[1:]
+        assert (
+            np.linalg.norm(end[qa][:2] - end[qb][:2]) < 0.025 and abs(end[qa][2] - end[qb][2] - 0.045) < 0.006
+        )
+
+
+def test_augment_writes_a_file_that_reads_back(tmp_path, capsys):
+    out = tmp_path / "augmented.hdf5"
+    code = main(
+        [
+            "augment",
+            str(FILES["panda"]),
+            "--out",
+            str(out),
+            "--se3",
+            "2",
+            "--causal",
+            "1",
+            "--render",
+            "agentview",
+            "--size",
+            "64",
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    back = read_robomimic(out)
+    assert summary["se3"]["successes"] == 2 and len(back) == 2 + summary["causal"]["counterfactuals"]
+    source = read_robomimic(FILES["panda"])
+    with h5py.File(out, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        assert env_args == source.meta.env_args
+        for demo in f["data"].values():
+            assert demo["obs/agentview_image"].shape[1:] == (64, 64, 3)
+            assert demo["states"].shape[1] == source[0].states.shape[1]
+            assert demo.attrs["model_file"] == source[0].attrs["model_file"]
+    assert main(["augment", str(FILES["panda"]), "--out", str(out), "--quiet"]) == 2  # exists
+    assert "exists" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(
+    not ROBOSUITE_PYTHON.exists() and os.environ.get("ROCODA_REQUIRE_ROBOSUITE") != "1",
+    reason="robosuite's own environment (.venv-robosuite) is not installed",
+)
+def test_robosuite_loads_augmented_demos_and_judges_them_successful(tmp_path):
+    out = tmp_path / "augmented.hdf5"
+    assert main(["augment", str(FILES["panda"]), "--out", str(out), "--se3", "2", "--quiet"]) == 0
+    result = subprocess.run(
+        [str(ROBOSUITE_PYTHON), str(ROOT / "scripts" / "robosuite_check.py"), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = [json.loads(line) for line in result.stdout.splitlines() if line.startswith('{"demo"')]
+    assert len(rows) == 2
+    for row in rows:
+        # robosuite rebuilds the scene from our model_file, takes our states as they are, and its own
+        # success check holds at the last state of each generated demo.
+        assert row["loaded"] and row["max_abs_state_diff"] == 0.0, row
+        assert row["success_last"], row
