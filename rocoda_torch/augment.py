@@ -125,7 +125,7 @@ def _render(
         states = np.asarray(e.states)
         frames = {c: np.empty((len(states), size, size, 3), np.uint8) for c in cameras}
         for t, state in enumerate(states):
-            env.scene.set_pose_state(state)
+            env.set_render_state(state)
             for c in cameras:
                 env.scene.render(c, size, size, out=frames[c][t])
         bar.update(1)

@@ -75,25 +75,26 @@ def test_plain_dataset_serves_the_recorded_frames_and_obs_upright(recorded):
 
 
 def test_rerender_matches_recorded_frames(recorded, envs):
-    """A re-render of recorded states against robosuite's own frames. MuJoCo 3.3.7 (robosuite's) with
-    these settings gives 0.0-0.5 grey levels; MuJoCo 4 samples the textured floor plane differently at
-    grazing angles (about 25 levels on its pixels), so the floor is measured apart: everything else stays
-    within one grey level, and the whole frame within two (docs/external.md)."""
+    """A re-render of recorded states against robosuite's own frames (posed one physics step back, as
+    robosuite 1.5 renders them). Everything but the floor plane matches to a fraction of a grey level;
+    MuJoCo 4 lays the floor's uniform texture out differently from the MuJoCo 3.3.7 that recorded the file
+    (its tile lines shift), about 25 levels on the few floor pixels, so it is measured apart."""
     name, episodes = recorded
     env = envs[name]
     floor = env.model.geom("floor").id
-    ep = episodes[0]
     for cam in ("agentview", "robot0_eye_in_hand"):
         whole, off_floor = [], []
-        for t in np.linspace(0, len(ep) - 1, 6).astype(int):
-            env.scene.set_pose_state(np.asarray(ep.states)[t])
-            render = env.scene.render(cam, 84, 84).astype(np.float64)[::-1]
-            seg = env.scene.render(cam, 84, 84, segmentation=True)[::-1, :, 0]
-            diff = np.abs(render - np.asarray(ep.obs[f"{cam}_image"][t], dtype=np.float64)).mean(axis=-1)
-            whole.append(diff.mean())
-            off_floor.append(diff[seg != floor].mean())
-        assert np.mean(off_floor) <= 1.0, (cam, off_floor)
-        assert np.mean(whole) <= 2.0, (cam, whole)
+        for ep in episodes:
+            for t in np.linspace(0, len(ep) - 1, 4).astype(int):
+                env.set_render_state(np.asarray(ep.states)[t])
+                render = env.scene.render(cam, 84, 84).astype(np.float64)[::-1]
+                seg = env.scene.render(cam, 84, 84, segmentation=True)[::-1, :, 0]
+                recorded_frame = np.asarray(ep.obs[f"{cam}_image"][t], dtype=np.float64)
+                diff = np.abs(render - recorded_frame).mean(axis=-1)
+                whole.append(diff.mean())
+                off_floor.append(diff[seg != floor].mean())
+        assert np.mean(off_floor) <= 0.25, (cam, off_floor)
+        assert np.mean(whole) <= 1.6, (cam, whole)
 
 
 def test_recorded_scene_is_understood(recorded, envs):
@@ -125,7 +126,7 @@ def test_replay_of_recorded_actions_redoes_the_task(recorded, envs):
     name, episodes = recorded
     env = envs[name]
     ep = episodes[0]
-    env.set_state(np.asarray(ep.states)[0])
+    env.start_episode(np.asarray(ep.states)[0])
     for action in np.asarray(ep.actions):
         env.step(action)
     states = env.get_state()
@@ -133,7 +134,7 @@ def test_replay_of_recorded_actions_redoes_the_task(recorded, envs):
     m = env.model
     a = states[1:][env.scene.object_qpos_slice("cubeA")][:3]
     b = states[1:][env.scene.object_qpos_slice("cubeB")][:3]
-    assert np.linalg.norm(a[:2] - b[:2]) < 0.02 and abs(a[2] - b[2] - 0.045) < 0.006, (a, b, m.nq)
+    assert np.linalg.norm(a[:2] - b[:2]) < 0.035 and abs(a[2] - b[2] - 0.045) < 0.006, (a, b, m.nq)
 
 
 def test_causal_resample_on_a_recorded_file_passes_a_plain_physics_check(recorded):
@@ -181,14 +182,15 @@ def test_se3_retarget_on_a_recorded_file_makes_demos_that_stack(recorded):
         assert ep.attrs["model_file"] == episodes[0].attrs["model_file"]
         last = np.asarray(ep.states)[-1][1:]
         a, b = last[qa][:3], last[qb][:3]
-        assert np.linalg.norm(a[:2] - b[:2]) < 0.025 and abs(a[2] - b[2] - 0.045) < 0.006  # on its top
+        # Flat on cubeB's top (0.02 + 0.025 m above its centre), its centre over that face (half-diagonal 0.035).
+        assert np.linalg.norm(a[:2] - b[:2]) < 0.035 and abs(a[2] - b[2] - 0.045) < 0.006
         # Replaying its actions from its first state in a fresh simulator ends stacked too.
-        env.set_state(np.asarray(ep.states)[0])
+        env.start_episode(np.asarray(ep.states)[0])
         for action in np.asarray(ep.actions):
             env.step(action)
         end = env.get_state()[1:]
         assert (
-            np.linalg.norm(end[qa][:2] - end[qb][:2]) < 0.025 and abs(end[qa][2] - end[qb][2] - 0.045) < 0.006
+            np.linalg.norm(end[qa][:2] - end[qb][:2]) < 0.035 and abs(end[qa][2] - end[qb][2] - 0.045) < 0.006
         )
 
 

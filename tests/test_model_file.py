@@ -95,7 +95,9 @@ def copy_fixture(tmp_path: Path, change) -> Path:
 
 
 def test_no_model_file_is_a_clear_error(tmp_path):
-    path = copy_fixture(tmp_path, lambda f: [f[f"data/{d}"].attrs.__delitem__("model_file") for d in f["data"]])
+    path = copy_fixture(
+        tmp_path, lambda f: [f[f"data/{d}"].attrs.__delitem__("model_file") for d in f["data"]]
+    )
     with pytest.raises(RecordedSceneError, match=r"demo 'demo_0': no 'model_file' attribute"):
         make_env(read_robomimic(path))
 
@@ -161,5 +163,7 @@ def test_a_file_without_states_serves_its_recorded_frames(tmp_path, robomimic_fi
     item = ds[3]
     with h5py.File(path, "r") as f:
         frame = f[f"data/{item['episode']}/obs/agentview_image"][item["t"]]
-    assert np.array_equal((item["images"]["agentview"][0] * 255).round().byte().permute(1, 2, 0).numpy(), frame)
+    assert np.array_equal(
+        (item["images"]["agentview"][0] * 255).round().byte().permute(1, 2, 0).numpy(), frame
+    )
     assert json.loads(json.dumps(ds.meta.env_args))["env_name"] == "Lift"

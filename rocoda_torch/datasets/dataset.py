@@ -184,7 +184,7 @@ class AugmentedDemoDataset(Dataset):
                 row = 0
                 for ep in self.episodes:
                     for state in np.asarray(ep.states):
-                        env.scene.set_pose_state(state)
+                        env.set_render_state(state)
                         for cam, ds in sets.items():
                             ds[row] = env.scene.render(cam, h, w)
                         row += 1
@@ -246,7 +246,7 @@ class AugmentedDemoDataset(Dataset):
         env = self._scene_env()
         votes = []
         state = np.asarray(ep.states[0])
-        env.scene.set_pose_state(state)
+        env.set_render_state(state)
         for cam in self.cameras:
             recorded = np.asarray(ep.obs[f"{cam}_image"][0], dtype=np.float32)
             h, w = recorded.shape[:2]
@@ -398,7 +398,7 @@ class AugmentedDemoDataset(Dataset):
             # Rendered into one reused buffer: the float copy below is the batch's only image allocation.
             frames = self._frame_buffer(len(states))
             for j, state in enumerate(states):
-                env.scene.set_pose_state(state)  # positions are all a render needs
+                env.set_render_state(state)  # positions are all a render needs
                 env.scene.render(camera, *self.image_size, out=frames[j])
         chw = torch.from_numpy(frames).permute(0, 3, 1, 2)
         return chw.to(torch.float32, memory_format=torch.contiguous_format).div_(255.0)

@@ -131,7 +131,7 @@ class Retargeter:
             self.pose_sampler(env.scene, rng)
             env.set_state(env.get_state())  # forward the new poses and let every goal start from them
         if initial_state is not None:
-            env.set_state(initial_state)
+            env.start_episode(initial_state)
         lo, hi = cfg.offset_range
         self._offsets = {
             arm: [int(rng.integers(lo, hi + 1)) for _ in subs] for arm, subs in self.arm_subtasks.items()

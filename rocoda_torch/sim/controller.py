@@ -35,6 +35,8 @@ _DAMPING_6 = DAMPING**2 * np.eye(6)
 OSC_KP = 150.0  # robosuite OSC_POSE's default stiffness, critically damped
 OSC_NULL_KP = 10.0
 JOINT_KP = 100.0  # joint-space PD of torque-driven arms given joint targets
+_RIDGE_6 = 1e-9 * np.eye(6)  # keeps the task-space inverses finite at a singular configuration
+_BLOCK_DIAGONAL = np.kron(np.eye(2), np.ones((3, 3)))
 
 
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -112,6 +114,7 @@ class ArmController:
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._mass = np.zeros((m.nv, m.nv))
+        self._mass_idx = (self.dof_idx[:, None] * m.nv + self.dof_idx[None, :]).ravel()  # the arm's block
         self._scratch = mujoco.MjData(m)  # for absolute-pose IK iterations, never stepped
         self.goal = np.eye(4)  # the last commanded end-effector pose (MimicGen's "target pose")
         self.joint_goal: np.ndarray | None = None  # torque drive: joint targets instead of a pose
@@ -208,35 +211,39 @@ class ArmController:
         self.scene.data.ctrl[self.act_idx] = np.clip(self._torques(), self._tau_lo, self._tau_hi) / self._gear
 
     def _torques(self) -> np.ndarray:
+        """OSC torques, written with few numpy calls: it runs at every physics substep."""
         m, d = self.scene.model, self.scene.data
         dof = self.dof_idx
         q, qd = d.qpos[self.qpos_idx], d.qvel[dof]
         _full_mass(m, d, self._mass)
-        M = self._mass[np.ix_(dof, dof)]
+        M = self._mass.take(self._mass_idx).reshape(self.dof, self.dof)
         bias = d.qfrc_bias[dof]
         if self.joint_goal is not None:
             kd = 2.0 * np.sqrt(JOINT_KP)
             return M @ (JOINT_KP * (self.joint_goal - q) - kd * qd) + bias
         mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.site)
-        Jp, Jr = self._jacp[:, dof], self._jacr[:, dof]
-        J = np.vstack((Jp, Jr))
-        current = self.eef_pose()
-        e_pos = self.goal[:3, 3] - current[:3, 3]
-        e_rot = axis_angle_between(current[:3, :3], self.goal[:3, :3])
+        J = np.concatenate((self._jacp[:, dof], self._jacr[:, dof]))
+        R, G = d.site_xmat[self.site].reshape(3, 3), self.goal[:3, :3]
+        e_pos = self.goal[:3, 3] - d.site_xpos[self.site]
+        # robosuite's orientation error: half the sum of the cross products of current and goal axes.
+        e_rot = 0.5 * (R[[1, 2, 0]] * G[[2, 0, 1]] - R[[2, 0, 1]] * G[[1, 2, 0]]).sum(axis=1)
+        X = np.linalg.solve(M, J.T)  # M^-1 J^T
+        A = J @ X  # the inverse task-space inertia
+        # Position and orientation decoupled, each with its own task-space inertia (robosuite's default);
+        # the full one is for the null-space projection. One call inverts both: the inverse of the
+        # block-diagonal part is the two blocks' inverses.
+        blocks = A * _BLOCK_DIAGONAL
+        lam, lam_pr = np.linalg.inv(np.stack((A, blocks)) + _RIDGE_6)
+        lam_p, lam_r = lam_pr[:3, :3], lam_pr[3:, 3:]
+        v = J @ qd
         kd = 2.0 * np.sqrt(OSC_KP)
-        M_inv = np.linalg.inv(M)
-        # Position and orientation decoupled, each with its own task-space inertia (robosuite's default).
-        lam_p = np.linalg.pinv(Jp @ M_inv @ Jp.T, rcond=1e-6)
-        lam_r = np.linalg.pinv(Jr @ M_inv @ Jr.T, rcond=1e-6)
-        force = lam_p @ (OSC_KP * e_pos - kd * (Jp @ qd))
-        torque = lam_r @ (OSC_KP * e_rot - kd * (Jr @ qd))
-        tau = Jp.T @ force + Jr.T @ torque
-        # Null-space pull to the ready pose, projected so that it does not disturb the end effector.
-        lam = np.linalg.pinv(J @ M_inv @ J.T, rcond=1e-6)
-        J_bar = M_inv @ J.T @ lam
+        force = lam_p @ (OSC_KP * e_pos - kd * v[:3])
+        torque = lam_r @ (OSC_KP * e_rot - kd * v[3:])
+        tau = J[:3].T @ force + J[3:].T @ torque
+        # Null-space pull to the rest pose, projected (I - J^T Jbar^T) so it does not move the end effector.
         kd_null = 2.0 * np.sqrt(OSC_NULL_KP)
         tau_null = M @ (OSC_NULL_KP * (self.q_rest - q) - kd_null * qd)
-        return tau + (self._eye - J.T @ J_bar.T) @ tau_null + bias
+        return tau + tau_null - J.T @ (lam @ (X.T @ tau_null)) + bias
 
     # ---- inverse kinematics ----------------------------------------------------------------------------
     def _ik_step(self, data: mujoco.MjData, q: np.ndarray, goal: np.ndarray) -> np.ndarray:

@@ -85,6 +85,11 @@ class ControlledEnv(ABC):
         for ctrl in self.controllers.values():
             ctrl.hold()
 
+    def start_episode(self, state: np.ndarray) -> None:
+        """Set `state` as the first state of an episode (controllers as the recording framework resets
+        them); `set_state` is for states in the middle of one."""
+        self.set_state(state)
+
     def step(self, action: np.ndarray) -> None:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (self.action_dim,):
@@ -108,10 +113,13 @@ class ControlledEnv(ABC):
                 ctrl.goal = ctrl.eef_pose()
                 ctrl.apply_joints(a[:-1], a[-1])
         if self._substepped:
+            # Torques from the kinematics of the state they act on: step1 (positions, velocities, mass
+            # matrix, bias forces), the control law, then step2 (forces and integration).
             for _ in range(self.substeps):
+                mujoco.mj_step1(m, d)
                 for ctrl in self._substepped:
                     ctrl.substep()
-                mujoco.mj_step(m, d)
+                mujoco.mj_step2(m, d)
         else:
             mujoco.mj_step(m, d, nstep=self.substeps)
         mujoco.mj_forward(m, d)
@@ -139,6 +147,10 @@ class ControlledEnv(ABC):
     def gripper_qpos(self, fingers: np.ndarray) -> np.ndarray:
         """The `<arm>_gripper_qpos` observation from finger joint positions (T, n_fingers)."""
         return fingers
+
+    def set_render_state(self, state: np.ndarray) -> None:
+        """Pose the scene as a camera frame of `state` shows it (positions only: enough to render)."""
+        self.scene.set_pose_state(state)
 
     def episode_attrs(self) -> dict:
         """Per-demo attributes every episode recorded in this env carries (a recorded scene's model_file)."""

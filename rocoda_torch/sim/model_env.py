@@ -210,9 +210,18 @@ class ModelFileEnv(ControlledEnv):
             d.qvel[held_dofs] = 0.0
         d.time = 0.0
         d.qvel[:] = 0.0
-        self.set_state(self.scene.get_state())
+        self.start_episode(self.scene.get_state())
         self.t = 0
         return self.scene.get_state()
+
+    def start_episode(self, state: np.ndarray) -> None:
+        """As robosuite resets a robot: the null-space rest pose is the arm's first configuration and the
+        gripper command starts at 0 (half open), moving 0.2 a step from there."""
+        self.set_state(state)
+        for ctrl in self.controllers.values():
+            ctrl.q_rest = ctrl.joint_positions()
+            if ctrl.spec.gripper_speed is not None:
+                ctrl.gripper_now = 0.0
 
     def _placement_ranges(self) -> dict[str, tuple[np.ndarray, np.ndarray, bool, float]]:
         """Per object: the (lo, hi) box of the sources' initial xy, whether yaw was random, a footprint."""
@@ -257,6 +266,12 @@ class ModelFileEnv(ControlledEnv):
             if self._success is not None
             else self.end_configuration(self.scene)
         )
+
+    def set_render_state(self, state: np.ndarray) -> None:
+        """As the recording framework rendered `state` (robosuite 1.5: one physics step earlier)."""
+        posed = np.array(state, dtype=np.float64)
+        posed[1 : 1 + self.model.nq] = self.recipes.posed(state)
+        self.scene.set_pose_state(posed)
 
     def observations_of(self, states: np.ndarray, eef_poses: np.ndarray) -> dict[str, np.ndarray]:
         """The source file's low-dimensional keys that can be recomputed, along flat states."""

@@ -1,0 +1,175 @@
+"""rocoda-torch on files recorded by robosuite 1.5.2 itself (Stack, two 84x84 cameras): counterfactual
+states validated and rendered per second, SE3Retarget trials per second and success beside bare physics,
+and how closely a re-render of the recorded states matches the recorded frames."""
+
+from __future__ import annotations
+
+import os
+
+# Headless rendering unless the caller chose a backend; must precede the first mujoco import.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from _plot import bar_chart
+from _report import pin_to_one_core, report, table
+from se3_speed import bare_physics_seconds
+
+from rocoda_torch.io import read_robomimic
+from rocoda_torch.sim.boundary import make_env
+from rocoda_torch.transforms import CausalResample, SE3Retarget
+
+FIXTURES = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "robosuite"
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+ALPHA_STATES_PER_S = 8.3  # the paper authors' rocoda 0.1.1 on this kind of file and machine
+MIMICGEN_TRIALS_PER_S = 1 / 2.4  # NVIDIA MimicGen, robosuite 1.4.1 Stack, no cameras, 93 % success
+
+
+def counterfactual_rate(episodes, per_episode: int) -> dict[str, float]:
+    """Counterfactual states validated per second (the episode stage alone), rendered per second (both
+    cameras), and both together; with the acceptance share of the draws."""
+    start = time.perf_counter()
+    transform = CausalResample(num_per_episode=per_episode)
+    out, stats = transform.generate(episodes)
+    validated = time.perf_counter()
+    env = transform.bound.env
+    states = 0
+    for ep in out:
+        for state in ep.states:
+            env.set_render_state(state)
+            for cam in CAMERAS:
+                env.scene.render(cam, 84, 84)
+            states += 1
+    rendered = time.perf_counter()
+    draws = sum(stats.draws.values())
+    return {
+        "states": states,
+        "validated_per_s": states / (validated - start),
+        "rendered_per_s": states / (rendered - validated),
+        "both_per_s": states / (rendered - start),
+        "accepted": sum(stats.accepted.values()) / max(draws, 1),
+    }
+
+
+def rerender(episodes, env) -> tuple[float, float]:
+    """Mean |re-render - recorded| over every 5th recorded state and both cameras, grey levels 0-255:
+    the whole frame, and without the floor plane's pixels."""
+    floor = env.model.geom("floor").id
+    whole, off_floor = [], []
+    for ep in episodes:
+        for t in range(0, len(ep), 5):
+            env.set_render_state(np.asarray(ep.states)[t])
+            for cam in CAMERAS:
+                render = env.scene.render(cam, 84, 84).astype(np.float64)[::-1]  # robosuite's are flipped
+                seg = env.scene.render(cam, 84, 84, segmentation=True)[::-1, :, 0]
+                diff = np.abs(render - np.asarray(ep.obs[f"{cam}_image"][t], dtype=np.float64)).mean(axis=-1)
+                whole.append(diff.mean())
+                off_floor.append(diff[seg != floor].mean())
+    return float(np.mean(whole)), float(np.mean(off_floor))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="a run of under a minute")
+    args = parser.parse_args()
+    pinned = pin_to_one_core()
+    robots = ["panda"] if args.quick else ["panda", "ur5e"]
+    attempts = 10 if args.quick else 50
+    per_episode = 1 if args.quick else 4
+    rows, results, chart = [], {}, {"cf": [], "se3": []}
+    for robot in robots:
+        episodes = read_robomimic(FIXTURES / f"stack_{robot}.hdf5")
+        env = make_env(episodes)
+        diff, diff_off_floor = rerender(episodes, env)
+        cf = counterfactual_rate(episodes, per_episode)
+        faces = int(env.model.nmeshface)
+        r = SE3Retarget(attempts, mode="attempts").retargeter(episodes.without_frames())
+        start = time.perf_counter()
+        trials = [r.attempt(0, i) for i in range(attempts)]
+        elapsed = time.perf_counter() - start
+        steps = sum(t.steps for t in trials)
+        recorded = np.concatenate([t.episode.states for t in trials if t.success])
+        bare = bare_physics_seconds(r.env.model, recorded, r.env.substeps, steps)
+        wins = sum(t.success for t in trials)
+        causes = Counter(t.cause for t in trials if not t.success)
+        rows.append(
+            [
+                f"Stack, {robot} ({len(episodes)} demos)",
+                f"{cf['both_per_s']:.1f}",
+                f"{cf['validated_per_s']:.0f} ({cf['states']} states, {100 * cf['accepted']:.0f}% of draws "
+                f"accepted)",
+                f"{cf['rendered_per_s']:.1f} ({faces // 1000}k mesh faces)",
+                f"{attempts / elapsed:.2f}",
+                f"{wins}/{attempts} ({100 * wins / attempts:.0f}%)",
+                f"{elapsed / bare:.2f}",
+                f"{diff:.2f} ({diff_off_floor:.2f} off the floor)",
+                "; ".join(f"{c} x{n}" for c, n in causes.most_common()) or "-",
+            ]
+        )
+        chart["cf"].append((robot, cf["both_per_s"]))
+        chart["se3"].append((robot, attempts / elapsed))
+        if robot == "panda":
+            results.update(
+                cf_rendered_states_per_s=cf["both_per_s"],
+                se3_trials_per_s=attempts / elapsed,
+                se3_success_rate=wins / attempts,
+                se3_physics_ratio_vs_bare=elapsed / bare,
+                rerender_mean_abs_diff=diff,
+            )
+    body = (
+        "Files recorded by robosuite 1.5.2 (mujoco 3.3.7) with scripts/record_robosuite_fixture.py "
+        "(tests/fixtures/robosuite), read and simulated here from each demo's own model_file with mujoco "
+        f"{__import__('mujoco').__version__}; one process, {pinned}.\n\n"
+        f"- counterfactual states / s: CausalResample in episode mode, {per_episode} counterfactuals per "
+        "demo, every state validated in MuJoCo (contacts, fixture penetration, settling) and rendered for "
+        "both 84x84 cameras, from start to end (building the scene, phases and graphs included); the two "
+        "parts are also timed apart. Rendering uses the recorded model as robosuite does (its visual "
+        "meshes, 4x multisampling) on the CPU's software renderer (llvmpipe): its cost is the meshes' "
+        "faces, not the pixels.\n"
+        f"- SE3Retarget: {attempts} attempted trials (seeds (0, i)), delta OSC_POSE actions executed by the "
+        "library's operational-space controller on the file's torque-driven arm, success = the sources' end "
+        "configuration holding at the last state; no rendering. 'ours / bare physics' is the time of the "
+        "trials over plain `mj_step` for the same number of control steps on the same model.\n"
+        "- re-render: mean |re-render - recorded frame| over every 5th recorded state, both cameras, grey "
+        "levels 0-255, posed one physics step back as robosuite 1.5 renders. The floor plane's uniform "
+        "texture is laid out differently by MuJoCo 4 than by the MuJoCo 3.3.7 that recorded the files, so "
+        "it is also given without the floor's pixels.\n\n"
+        + table(
+            [
+                "file",
+                "counterfactual states / s",
+                "validated / s",
+                "rendered / s",
+                "SE3 trials / s",
+                "SE3 successes",
+                "ours / bare physics",
+                "re-render diff",
+                "failures",
+            ],
+            rows,
+        )
+        + f"\n\nTargets: >= 250 counterfactual states/s (30x the {ALPHA_STATES_PER_S} of the paper authors' "
+        "alpha package, nearly all of it rendering two shadowed views through robosuite); >= 4.2 SE3 "
+        f"trials/s (10x NVIDIA MimicGen's {MIMICGEN_TRIALS_PER_S:.2f} on robosuite 1.4.1 Stack, without "
+        "cameras, at its 93 % success); physics ratio <= 2; re-render diff <= 1."
+    )
+    bar_chart(
+        "external_speed",
+        "robosuite-recorded Stack files: rocoda-torch against the alpha package and MimicGen",
+        [
+            ("counterfactual states / s", [*chart["cf"], ("alpha rocoda 0.1.1", ALPHA_STATES_PER_S)]),
+            ("SE3 trials / s", [*chart["se3"], ("NVIDIA MimicGen", MIMICGEN_TRIALS_PER_S)]),
+        ],
+        ["/s", "/s"],
+        "Regenerate with python benchmarks/external_speed.py",
+    )
+    body += "\n\n![counterfactual states and SE3 trials per second](../images/external_speed.png)"
+    report("external_speed", "Recorded robosuite files", body, results, args.quick)
+
+
+if __name__ == "__main__":
+    main()
