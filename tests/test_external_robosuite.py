@@ -182,7 +182,7 @@ def test_se3_retarget_on_a_recorded_file_makes_demos_that_stack(recorded):
         assert ep.attrs["model_file"] == episodes[0].attrs["model_file"]
         last = np.asarray(ep.states)[-1][1:]
         a, b = last[qa][:3], last[qb][:3]
-        # Flat on cubeB's top (0.02 + 0.025 m above its centre), its centre over that face (half-diagonal 0.035).
+        # Flat on cubeB (0.02 + 0.025 m above its centre), its centre over the top face (half-diagonal 0.035).
         assert np.linalg.norm(a[:2] - b[:2]) < 0.035 and abs(a[2] - b[2] - 0.045) < 0.006
         # Replaying its actions from its first state in a fresh simulator ends stacked too.
         env.start_episode(np.asarray(ep.states)[0])
