@@ -118,8 +118,32 @@ def _inspect(args: argparse.Namespace) -> int:
     from .io import summarize
 
     summary = summarize(args.file)
+    summary["scene"] = _scene_summary(args.file)
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     return 0
+
+
+def _scene_summary(path: str) -> dict[str, Any]:
+    """What the simulator boundary makes of the file: the built-in task, the recorded model's arms,
+    gripper, objects, cameras, signals and success, or why there is no simulator for it."""
+    from .io import read_robomimic
+    from .sim.boundary import make_env
+    from .sim.model_env import ModelFileEnv, RecordedSceneError
+    from .sim.model_file import ModelFileError, asset_roots
+    from .sim.robosuite_names import NamingError
+
+    episodes = read_robomimic(path)
+    try:
+        env = make_env(episodes)
+    except (ModelFileError, RecordedSceneError, NamingError) as exc:
+        return {"simulator": "none", "reason": str(exc)}
+    if not isinstance(env, ModelFileEnv):
+        return {"simulator": f"built-in task {episodes.meta.task or env.__class__.__name__}"}
+    return {
+        "simulator": "recorded model_file",
+        "assets": f"found under {', '.join(map(str, asset_roots())) or 'no root'}",
+        **env.describe(),
+    }
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -182,6 +206,7 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"{'yes' if datagen['present'] else 'no'} ({datagen['demos']}/{summary['n_demos']} demos)",
         ),
     ]
+    facts += _scene_facts(summary.get("scene"))
     width = max(len(name) for name, _ in facts)
     lines = [f"{name:<{width}}  {value}" for name, value in facts]
     lines += ["", *_key_lines(summary["keys"])]
@@ -191,6 +216,28 @@ def format_summary(summary: dict[str, Any]) -> str:
         for note in differences["demos"]:
             lines.append(f"  {note['demo']}: missing {note['missing'] or '-'}, extra {note['extra'] or '-'}")
     return "\n".join(lines)
+
+
+def _scene_facts(scene: dict[str, Any] | None) -> list[tuple[str, str]]:
+    if not scene:
+        return []
+    facts = [("simulator", scene["simulator"])]
+    if "reason" in scene:
+        facts.append(("why", scene["reason"]))
+    if "assets" in scene:
+        facts.append(("assets", scene["assets"]))
+    for arm, a in scene.get("arms", {}).items():
+        facts.append((f"arm {arm}", f"{len(a['joints'])} joints ({a['drive']}), tool site {a['tool_site']}"))
+        facts.append(
+            (f"gripper {arm}", f"{len(a['fingers'])} finger joints, actuators {a['gripper_actuators']}")
+        )
+    if "objects" in scene:
+        facts.append(("objects", ", ".join(f"{k} ({v})" for k, v in scene["objects"].items()) or "none"))
+        facts.append(("scene cameras", ", ".join(scene["cameras"])))
+        facts.append(("signals", "; ".join(f"{k}: {v}" for k, v in scene["signals"].items()) or "none"))
+        facts.append(("success", "; ".join(scene["success"]) or "unknown"))
+        facts.append(("not recomputable", ", ".join(scene["not_recomputable_obs"]) or "none"))
+    return facts
 
 
 def _key_lines(keys: dict[str, dict[str, Any]]) -> list[str]:

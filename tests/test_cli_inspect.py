@@ -82,7 +82,11 @@ def test_inspect_text_summary(robomimic_file: Path, capsys) -> None:
 
 
 def test_summarize_matches_cli(robomimic_file: Path, capsys) -> None:
-    assert summarize(robomimic_file) == inspect_json(robomimic_file, capsys)
+    cli = inspect_json(robomimic_file, capsys)
+    scene = cli.pop("scene")
+    assert summarize(robomimic_file) == cli
+    # The file's model_file is a stand-in with no joints: the CLI says why there is no simulator.
+    assert scene["simulator"] == "none" and "demo_0" in scene["reason"] and "states" in scene["reason"]
 
 
 def test_python_dash_m_inspect(robomimic_file: Path, tmp_path: Path) -> None:

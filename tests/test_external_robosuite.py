@@ -251,3 +251,48 @@ def test_robosuite_loads_augmented_demos_and_judges_them_successful(tmp_path):
         # success check holds at the last state of each generated demo.
         assert row["loaded"] and row["max_abs_state_diff"] == 0.0, row
         assert row["success_last"], row
+
+
+def test_inspect_reports_what_the_library_understood(capsys):
+    assert main(["inspect", str(FILES["ur5e"]), "--json"]) == 0
+    scene = json.loads(capsys.readouterr().out)["scene"]
+    assert scene["simulator"] == "recorded model_file" and scene["assets"].startswith("found under")
+    arm = scene["arms"]["robot0"]
+    assert arm["drive"] == "torque" and len(arm["joints"]) == 6 and len(arm["fingers"]) == 6
+    assert scene["objects"] == {"cubeA": "cubeA_main", "cubeB": "cubeB_main"}
+    assert scene["signals"] == {"grasp": "robot0 grasps cubeA"}
+    assert "robot0_joint_acc" in scene["not_recomputable_obs"]
+
+
+def test_dataset_with_online_counterfactuals_renders_them_in_workers():
+    from torch.utils.data import DataLoader
+
+    ds = AugmentedDemoDataset(
+        FILES["panda"],
+        [CausalResample(mode="online")],
+        cameras=["agentview"],
+        obs_horizon=2,
+        progress=False,
+    )
+    assert ds.frame_source == "render" and "robot0_joint_acc" not in ds.obs_keys
+    indices = list(range(0, 60, 6))
+    loader = DataLoader(torch.utils.data.Subset(ds, indices), batch_size=5, num_workers=2)
+    batches = list(loader)
+    env = make_env(read_robomimic(FILES["panda"]))
+    moved = 0
+    for b, start in zip(batches, (0, 5), strict=True):
+        for j in range(5):
+            i = indices[start + j]
+            states = ds.item_states(i)
+            # The served object observation is the drawn state's, the frame its render.
+            assert np.allclose(
+                b["obs"]["object"][j].numpy(), env.recipes.compute(states, ["object"])["object"], atol=1e-5
+            )
+            env.set_render_state(states[-1])
+            frame = torch.from_numpy(env.scene.render("agentview", 84, 84)).permute(2, 0, 1) / 255.0
+            assert torch.allclose(b["images"]["agentview"][j, -1], frame, atol=1 / 255)
+            source = ds._table().states[
+                ds.index.starts[ds.index.window(i).episode] + ds.index.window(i).obs_frames
+            ]
+            moved += not np.array_equal(states, source)
+    assert moved >= 3

@@ -167,3 +167,19 @@ def test_a_file_without_states_serves_its_recorded_frames(tmp_path, robomimic_fi
         (item["images"]["agentview"][0] * 255).round().byte().permute(1, 2, 0).numpy(), frame
     )
     assert json.loads(json.dumps(ds.meta.env_args))["env_name"] == "Lift"
+
+
+def test_demos_whose_models_differ_in_structure_are_refused(tmp_path):
+    def extra_body(f):
+        xml = f["data/demo_1"].attrs["model_file"]
+        xml = xml.decode() if isinstance(xml, bytes) else xml
+        f["data/demo_1"].attrs["model_file"] = xml.replace(
+            "<worldbody>",
+            '<worldbody><body name="intruder" pos="0 0 2"><freejoint/><geom size="0.01"/></body>',
+            1,
+        )
+
+    with pytest.raises(
+        RecordedSceneError, match=r"demo 'demo_1', attribute model_file: its model has another"
+    ):
+        make_env(read_robomimic(copy_fixture(tmp_path, extra_body)))

@@ -105,10 +105,16 @@ class AugmentedDemoDataset(Dataset):
         self._scene_source = self.episodes.without_frames()
         if self.frame_source == "recorded" and self._flipped is None:
             self._flipped = self._detect_flip()
-        self.obs_keys = tuple(obs_keys) if obs_keys is not None else _low_dim_keys(self.episodes)
+        self.online = self.transforms.of_stage("online")
+        if obs_keys is not None:
+            self.obs_keys = tuple(obs_keys)
+        else:
+            self.obs_keys = _low_dim_keys(self.episodes)
+            if self.online:  # recorded keys the simulator cannot recompute would be stale in a new draw
+                stale = set(self._scene_env().stale_obs_keys())
+                self.obs_keys = tuple(k for k in self.obs_keys if k not in stale)
         self._check_obs_keys(self.episodes, self.obs_keys, f"the augmented episodes of {where}")
         self.index = WindowIndex([len(e) for e in self.episodes], obs_horizon, action_horizon)
-        self.online = self.transforms.of_stage("online")
         self.sample_transforms = self.transforms.of_stage("sample")
         # The proprio "state" that layouts concatenate (LeRobot's observation.state, ACT's qpos): the
         # observation keys but the objects' poses, unless chosen; the canonical layout keeps every key.

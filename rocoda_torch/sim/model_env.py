@@ -32,6 +32,7 @@ from .scene import Scene
 from .tasks.base import Subtask
 
 PLACE_TRIES = 200
+LEARN_FROM = 20  # source demos that signals, success and observation recipes are learned from
 SETTLE_STEPS = 50
 YAW_VARIES = math.radians(20)  # sources whose initial yaws spread wider than this had random yaws
 
@@ -66,6 +67,7 @@ class ModelFileEnv(ControlledEnv):
         self.model_xml = xml
         where = f"{where_file}, demo {first.name!r}, attribute model_file"
         model = load_model(xml, asset_roots, where=where)
+        self._check_models_agree(episodes, model, asset_roots, where_file)
         state_size = 1 + model.nq + model.nv
         for ep in episodes:
             shape = tuple(np.shape(ep.states))
@@ -106,16 +108,42 @@ class ModelFileEnv(ControlledEnv):
             for a, s in arms.items()
         }
         self._sides = finger_side_geoms(scene, sides)
-        self.signal_predicates, self.signal_agreement = infer_signals(scene, self._sides, self.sources)
-        self.end_configuration = EndConfiguration.from_sources(scene, self.sources)
+        learn = self.sources[:LEARN_FROM]
+        self.signal_predicates, self.signal_agreement = infer_signals(scene, self._sides, learn)
+        self.end_configuration = EndConfiguration.from_sources(scene, learn)
         self.subtasks = self._subtasks_from_signals()
         self._success = success
-        self.recipes = ObsRecipes(scene, self.sources)
+        self.recipes = ObsRecipes(scene, learn)
         self._initial = [np.asarray(ep.states)[0] for ep in self.sources]
         self._ranges = self._placement_ranges()
         self.set_state(self._initial[0])
 
     # ---- what the scene is ---------------------------------------------------------------------------
+    @staticmethod
+    def _check_models_agree(episodes: EpisodeSet, model: mujoco.MjModel, roots, where_file: str) -> None:
+        """Demos may store different model files (robosuite rebuilds its model at every hard reset); they
+        must describe one structure, since states of one demo are set into the model of another."""
+        first = episodes[0]
+        seen = {first.attrs["model_file"]}
+        bodies = [model.body(b).name for b in range(model.nbody)]
+        for ep in episodes:
+            xml = ep.attrs.get("model_file")
+            if xml is None:
+                raise RecordedSceneError(f"{where_file}, demo {ep.name!r}: no 'model_file' attribute")
+            if xml in seen:
+                continue
+            seen.add(xml)
+            text = xml.decode() if isinstance(xml, bytes) else str(xml)
+            other = load_model(text, roots, where=f"{where_file}, demo {ep.name!r}, attribute model_file")
+            if (other.nq, other.nv) != (model.nq, model.nv) or [
+                other.body(b).name for b in range(other.nbody)
+            ] != bodies:
+                raise RecordedSceneError(
+                    f"{where_file}, demo {ep.name!r}, attribute model_file: its model has another structure "
+                    f"than demo {first.name!r}'s (nq {other.nq} vs {model.nq}, nv {other.nv} vs {model.nv}, "
+                    f"{other.nbody} vs {model.nbody} bodies); split the file by model to augment it"
+                )
+
     def _ready_poses(self, model: mujoco.MjModel, arms: Mapping[str, ArmSpec]) -> dict[str, np.ndarray]:
         """The mean first-step joint positions of the sources: the pose the recording framework resets to."""
         out = {}

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 from ..episodes import Episode
@@ -102,8 +103,10 @@ def infer_signals(
 
 
 @dataclass(frozen=True)
-class Placement:
-    """`obj` rests on `support` ('' for the world) with its centre at `offset` in the support's frame."""
+class RestsOn:
+    """`obj` rests on `support` ('' for the world) with its centre at `offset` in the support's frame
+    (yaw only), within `tol_xy` of it, or, where the support is a box, anywhere over its top face
+    (`face`: its half extents)."""
 
     obj: str
     support: str
@@ -111,12 +114,13 @@ class Placement:
     tol_xy: float
     tol_z: float
     released: bool  # no arm touched it at the end of the sources
+    face: tuple[float, float] | None = None
 
 
 class EndConfiguration:
     """Success as the end configuration of the source demos (see the module docstring)."""
 
-    def __init__(self, placements: Sequence[Placement]) -> None:
+    def __init__(self, placements: Sequence[RestsOn]) -> None:
         self.placements = tuple(placements)
 
     @classmethod
@@ -145,7 +149,8 @@ class EndConfiguration:
             else:
                 tol_xy = float(max(0.015, 3 * np.linalg.norm(spread[:2])))
             tol_z = float(max(0.01, 3 * spread[2]))
-            placements.append(Placement(obj, support, offsets.mean(axis=0), tol_xy, tol_z, released))
+            face = _top_face(scene, support) if support else None
+            placements.append(RestsOn(obj, support, offsets.mean(axis=0), tol_xy, tol_z, released, face))
         return cls(placements)
 
     def __call__(self, scene: Scene) -> bool:
@@ -154,7 +159,11 @@ class EndConfiguration:
         d = scene.data
         for p in self.placements:
             offset = _offset(scene, p.obj, p.support)
-            if np.linalg.norm(offset[:2] - p.offset[:2]) > p.tol_xy or abs(offset[2] - p.offset[2]) > p.tol_z:
+            if p.face is not None:
+                over = abs(offset[0]) <= p.face[0] and abs(offset[1]) <= p.face[1]
+            else:
+                over = np.linalg.norm(offset[:2] - p.offset[:2]) <= p.tol_xy
+            if not over or abs(offset[2] - p.offset[2]) > p.tol_z:
                 return False
             if p.support and not scene.in_contact(p.obj, p.support):
                 return False
@@ -169,10 +178,28 @@ class EndConfiguration:
         out = []
         for p in self.placements:
             on = p.support or "the table"
+            if p.face is not None:
+                where = f"over its {2 * p.face[0]:.3f} x {2 * p.face[1]:.3f} m top"
+                out.append(f"{p.obj} rests on {on}, {p.offset[2]:.3f} m above its centre, {where}")
+                continue
             out.append(
                 f"{p.obj} rests on {on} at offset {np.round(p.offset, 3).tolist()} (+-{p.tol_xy:.3f} m xy)"
             )
         return out
+
+
+def _top_face(scene: Scene, support: str) -> tuple[float, float] | None:
+    """Half extents (x, y) of an upright box support's top face, in its own frame; None otherwise."""
+    m = scene.model
+    geoms = [g for g in scene.entity_geoms(support) if m.geom_contype[g] or m.geom_conaffinity[g]]
+    if len(geoms) != 1 or int(m.geom_type[geoms[0]]) != int(mujoco.mjtGeom.mjGEOM_BOX):
+        return None
+    g = geoms[0]
+    if not np.allclose(np.abs(m.geom_quat[g]), [1, 0, 0, 0], atol=1e-6) or np.any(
+        np.abs(m.geom_pos[g][:2]) > 1e-6
+    ):
+        return None
+    return float(m.geom_size[g][0]), float(m.geom_size[g][1])
 
 
 def _positions(scene: Scene, state: np.ndarray, objects: Sequence[str]) -> np.ndarray:
