@@ -296,3 +296,18 @@ def test_dataset_with_online_counterfactuals_renders_them_in_workers():
             ]
             moved += not np.array_equal(states, source)
     assert moved >= 3
+
+
+def never(scene) -> bool:
+    return False
+
+
+def test_a_users_success_check_replaces_the_learned_one():
+    from rocoda_torch.sim.boundary import SimOptions
+
+    episodes = read_robomimic(FILES["panda"])
+    out, report = SE3Retarget(1, max_attempts=2, sim=SimOptions(success=never)).generate(episodes)
+    assert len(out) == 0 and report.causes.get("task not achieved", 0) + sum(
+        n for c, n in report.causes.items() if "subtask" in c
+    ) == 2
+    assert SE3Retarget(1, sim=SimOptions(success=never)).config()["sim"]["success"].endswith(".never")

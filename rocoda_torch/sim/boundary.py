@@ -12,11 +12,14 @@ stepping. Two implementations:
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from ..episodes import EpisodeSet
 from .env import ControlledEnv
+from .scene import Scene
 from .task_env import TaskEnv
 from .tasks import is_builtin, task_from_env_args
 
@@ -31,6 +34,20 @@ class SimOptions:
     asset_roots: tuple[str, ...] = ()
     arms: dict[str, Any] | None = None
     objects: dict[str, str] | None = None
+    # success(scene) -> bool replacing the end configuration learned from the sources (a module-level
+    # function, so that worker processes can use it)
+    success: Callable[[Scene], bool] | None = None
+
+    def config(self) -> dict[str, Any]:
+        """What changes a stage's output, JSON-able (stages put it in their cache keys)."""
+        return {
+            "asset_roots": list(self.asset_roots),
+            "arms": {k: dataclasses.asdict(v) for k, v in self.arms.items()} if self.arms else None,
+            "objects": self.objects,
+            "success": None
+            if self.success is None
+            else f"{self.success.__module__}.{self.success.__qualname__}",
+        }
 
 
 def make_env(
@@ -50,6 +67,7 @@ def make_env(
         asset_roots=list(opts.asset_roots) or None,
         arms=opts.arms,
         objects=opts.objects,
+        success=opts.success,
     )
 
 

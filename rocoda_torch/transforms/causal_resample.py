@@ -92,6 +92,7 @@ class CausalResample:
             "settle_tol": self.settle_tol,
             "max_draws": self.max_draws,
             "include_sources": self.keeps_sources,
+            "sim": None if self.sim is None else self.sim.config(),
         }
 
     def __getstate__(self) -> dict[str, Any]:

@@ -88,6 +88,7 @@ class SE3Retarget:
             else self.subtasks,
             "pose_sampler": _qualname(self.pose_sampler),
             "max_attempts": self.max_attempts,
+            "sim": None if self.sim is None else self.sim.config(),
             **asdict(self.retarget),
         }
 
