@@ -12,6 +12,7 @@ demo: setup
 	$(VENV)/bin/rocoda demo
 
 test: setup
+	$(VENV)/bin/ruff check .
 	ROCODA_REQUIRE_ROBOSUITE=1 $(VENV)/bin/python -m pytest -q
 
 bench: setup

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -107,8 +108,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     except BrokenPipeError:
         # The reader went away (`rocoda inspect FILE | head`): end quietly, as command-line tools do.
-        import os
-
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
@@ -148,7 +147,12 @@ def _scene_summary(path: str) -> dict[str, Any]:
 
 def _demo(args: argparse.Namespace) -> int:
     from .demo import run_demo  # imported here so `inspect` works without the simulator stack
+    from .sim.tasks import TASKS
 
+    if args.task not in TASKS:
+        return _user_error(f"unknown task {args.task!r}; built-in tasks are {', '.join(sorted(TASKS))}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        return _user_error(f"--out {args.out} is a file; the demo writes a folder of outputs")
     run_demo(
         task=args.task,
         out=args.out,
@@ -159,6 +163,11 @@ def _demo(args: argparse.Namespace) -> int:
         num_workers=args.workers,
     )
     return 0
+
+
+def _user_error(message: str) -> int:
+    print(f"rocoda: error: {message}", file=sys.stderr)
+    return EXIT_USAGE
 
 
 def _augment(args: argparse.Namespace) -> int:
