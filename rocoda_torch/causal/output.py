@@ -12,6 +12,8 @@ from ..sim.env import ControlledEnv
 from .phases import PhaseTable
 from .resample import Counterfactual
 
+SEGMENT_KEY = "rocoda_segment"
+
 
 def counterfactual_episode(
     source: Episode,
@@ -54,6 +56,9 @@ def counterfactual_episode(
         obs=obs,
         datagen=datagen,
         phases={arm: phases.phases[source.name][arm].labels() for arm in phases.arms},
+        # Where objects stop following one recorded motion (see Counterfactual.segments): other tools read
+        # it as demo/<SEGMENT_KEY>; the Dataset never serves a window across a change of it.
+        extras={SEGMENT_KEY: cf.segments()},
         attrs={k: v for k, v in source.attrs.items() if k == "model_file"},
         provenance=Provenance(
             source_file=source.provenance.source_file,

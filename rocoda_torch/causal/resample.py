@@ -61,6 +61,25 @@ class Counterfactual:
     states: np.ndarray  # (len(frames), S)
     assignments: list[Assignment] = field(default_factory=list)
     kept: list[tuple[str, ...]] = field(default_factory=list)  # resampleable, but no donor validated
+    # Where each object's state at each row comes from: (demo, frame); demo "" is the source itself.
+    origins: dict[str, list[tuple[str, int]]] = field(default_factory=dict)
+    # An item's window: every source step it was validated at and its states there (frames to chunk end).
+    covered: tuple[np.ndarray, np.ndarray] | None = None
+
+    def segments(self) -> np.ndarray:
+        """(rows,) int: a new id wherever some object's state stops following one recorded demo's motion
+        (it changes demo, or its frame in that demo does not advance by 0, 1 or 2 steps): the cuts where
+        a counterfactual's objects would teleport, which training windows must not span."""
+        ids = np.zeros(len(self.frames), dtype=np.int64)
+        current = 0
+        for t in range(1, len(self.frames)):
+            for per_row in self.origins.values():
+                (d0, f0), (d1, f1) = per_row[t - 1], per_row[t]
+                if d0 != d1 or not 0 <= f1 - f0 <= 2:
+                    current += 1
+                    break
+            ids[t] = current
+        return ids
 
 
 @dataclass
@@ -150,14 +169,26 @@ class CounterfactualSampler:
         return out
 
     # ---- drawing -------------------------------------------------------------------------------------
-    def window(self, source: str, frames: Sequence[int], rng: np.random.Generator) -> Counterfactual:
+    def window(
+        self, source: str, frames: Sequence[int], rng: np.random.Generator, *, through: int | None = None
+    ) -> Counterfactual:
         """A counterfactual of the given source frames (a frame stack): the partitions independent in every
-        phase the window touches, each from one donor, validated at every frame and settled once."""
+        phase the item touches, each from one donor, validated at every frame and settled once. With
+        `through` (the last step of the item's action chunk) the counterfactual must hold at every source
+        step from the first frame to it, not only at the frames shown: the arm is taught to drive through
+        those states. The states returned are the frames'."""
         frames = np.asarray(frames, dtype=np.int64)
-        keys = {self.segments[source][self.frame_segment[source][t]].phases for t in frames}
+        last = int(frames.max()) if through is None else max(int(frames.max()), int(through))
+        rows = np.arange(int(frames.min()), last + 1) if through is not None else frames
+        keys = {self.segments[source][self.frame_segment[source][t]].phases for t in rows}
         stat_key = self.segments[source][self.frame_segment[source][frames[-1]]].phases
-        cf = Counterfactual(source, frames, self.states[source][frames].copy())
-        self._fill(cf, self.graphs.resampleable(keys), 0, len(frames), rng, stat_key)
+        cf = Counterfactual(source, rows, self.states[source][rows].copy())
+        self._fill(cf, self.graphs.resampleable(keys), 0, len(rows), rng, stat_key)
+        if through is not None:
+            picked = frames - rows[0]
+            covered = cf.states
+            cf = Counterfactual(source, frames, covered[picked], cf.assignments, cf.kept)
+            cf.covered = (rows, covered)
         return cf
 
     def episode(self, source: str, rng: np.random.Generator) -> Counterfactual:
@@ -165,6 +196,7 @@ class CounterfactualSampler:
         when that donor validates, so it moves continuously wherever the method allows)."""
         T = len(self.states[source])
         cf = Counterfactual(source, np.arange(T), self.states[source].copy())
+        cf.origins = {name: [("", t) for t in range(T)] for name in self.scene.object_names}
         previous: dict[Partition, str] = {}
         for seg in self.segments[source]:
             parts = self.graphs.resampleable([seg.phases])
@@ -212,6 +244,9 @@ class CounterfactualSampler:
                     accepted = donor
                     cf.states[lo:hi] = trial
                     labels = labels_k
+                    for e in p:
+                        if e in cf.origins:
+                            cf.origins[e][lo:hi] = [(donor, int(f)) for f in dframes]
                     break
                 self.stats.rejected[stat_key, verdict.reason] += 1
             if accepted is None:

@@ -21,6 +21,7 @@ import torch
 from torch.utils.data import Dataset
 from torchvision import tv_tensors
 
+from ..causal.output import SEGMENT_KEY
 from ..episodes import EpisodeSet
 from ..io.h5cache import open_readonly
 from ..io.robomimic import read_robomimic
@@ -114,7 +115,12 @@ class AugmentedDemoDataset(Dataset):
                 stale = set(self._scene_env().stale_obs_keys())
                 self.obs_keys = tuple(k for k in self.obs_keys if k not in stale)
         self._check_obs_keys(self.episodes, self.obs_keys, f"the augmented episodes of {where}")
-        self.index = WindowIndex([len(e) for e in self.episodes], obs_horizon, action_horizon)
+        self.index = WindowIndex(
+            [len(e) for e in self.episodes],
+            obs_horizon,
+            action_horizon,
+            [e.extras.get(SEGMENT_KEY) for e in self.episodes],
+        )
         self.sample_transforms = self.transforms.of_stage("sample")
         # The proprio "state" that layouts concatenate (LeRobot's observation.state, ACT's qpos): the
         # observation keys but the objects' poses, unless chosen; the canonical layout keeps every key.
@@ -374,7 +380,12 @@ class AugmentedDemoDataset(Dataset):
         states = None
         for t in self.online:
             states = t.sample(
-                self.episodes[w.episode].name, w.obs_frames, seed=self.seed, epoch=self.epoch, index=index
+                self.episodes[w.episode].name,
+                w.obs_frames,
+                seed=self.seed,
+                epoch=self.epoch,
+                index=index,
+                through=int(w.action_steps[-1]),
             )
         return states
 
@@ -461,7 +472,6 @@ def _low_dim_keys(episodes: EpisodeSet) -> tuple[str, ...]:
     for e in episodes:
         keys = [k for k in keys if k in e.obs]
     return tuple(keys)
-
 
 
 def compute_stats(episodes: EpisodeSet, obs_keys: Sequence[str]) -> dict[str, dict[str, torch.Tensor]]:

@@ -1,6 +1,10 @@
 """Training windows over episodes: a frame stack of `obs_horizon` steps ending at t and an action chunk of
 `action_horizon` steps starting at t, padded at the episode's edges by repeating the edge step, with masks
-that say which entries are padding (as LeRobot's `*_is_pad` and ACT's `is_pad`)."""
+that say which entries are padding (as LeRobot's `*_is_pad` and ACT's `is_pad`).
+
+An episode may be cut into coherent segments (a counterfactual's objects follow one recorded motion within
+each): a window is then cut and padded at its segment's edges exactly as at the episode's, so no frame
+stack or action chunk spans a cut."""
 
 from __future__ import annotations
 
@@ -22,7 +26,14 @@ class Window:
 class WindowIndex:
     """Sample i -> (episode, t) for every step of every episode, in order."""
 
-    def __init__(self, lengths: list[int], obs_horizon: int = 1, action_horizon: int = 1) -> None:
+    def __init__(
+        self,
+        lengths: list[int],
+        obs_horizon: int = 1,
+        action_horizon: int = 1,
+        segments: list[np.ndarray | None] | None = None,
+    ) -> None:
+        """`segments[e]`: (T_e,) segment ids of episode e (a window never spans a change), or None."""
         if obs_horizon < 1 or action_horizon < 1:
             raise ValueError(
                 f"obs_horizon and action_horizon must be >= 1, got {obs_horizon}, {action_horizon}"
@@ -36,6 +47,26 @@ class WindowIndex:
         # whose wrapper costs more than the arithmetic on a handful of steps).
         self._obs_offsets = np.arange(1 - obs_horizon, 1)
         self._action_offsets = np.arange(action_horizon)
+        # First and last step of the segment of every step, over all episodes (the episode's own when it
+        # has no segments).
+        first, last = [], []
+        for e, n in enumerate(self.lengths):
+            ids = None if segments is None else segments[e]
+            if ids is None:
+                first.append(np.zeros(n, dtype=np.int64))
+                last.append(np.full(n, n - 1, dtype=np.int64))
+                continue
+            ids = np.asarray(ids).reshape(-1)
+            if len(ids) != n:
+                raise ValueError(f"episode {e}: {len(ids)} segment ids for {n} steps")
+            cuts = np.flatnonzero(ids[1:] != ids[:-1]) + 1
+            starts = np.concatenate(([0], cuts))
+            ends = np.concatenate((cuts, [n])) - 1
+            which = np.searchsorted(starts, np.arange(n), side="right") - 1
+            first.append(starts[which])
+            last.append(ends[which])
+        self._first = np.concatenate(first)
+        self._last = np.concatenate(last)
 
     def __len__(self) -> int:
         return int(self.starts[-1])
@@ -48,14 +79,14 @@ class WindowIndex:
 
     def window(self, i: int) -> Window:
         e, t = self.locate(i)
-        last = self.lengths[e] - 1
+        first, last = int(self._first[i]), int(self._last[i])
         raw_obs = self._obs_offsets + t
         raw_act = self._action_offsets + t
         return Window(
             episode=e,
             t=t,
-            obs_frames=np.maximum(raw_obs, 0),
-            obs_is_pad=raw_obs < 0,
+            obs_frames=np.maximum(raw_obs, first),
+            obs_is_pad=raw_obs < first,
             action_steps=np.minimum(raw_act, last),
             action_is_pad=raw_act > last,
         )

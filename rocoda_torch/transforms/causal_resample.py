@@ -27,7 +27,7 @@ import numpy as np
 from ..causal.graphs import CausalGraphs, infer_graphs, stateful_entities
 from ..causal.output import counterfactual_episode
 from ..causal.phases import PhaseTable, segment
-from ..causal.resample import CounterfactualSampler, RejectionStats
+from ..causal.resample import Counterfactual, CounterfactualSampler, RejectionStats
 from ..causal.validate import CounterfactualValidator, recorded_penetration
 from ..episodes import Episode, EpisodeSet
 from ..sim.boundary import SimOptions, make_env
@@ -92,6 +92,7 @@ class CausalResample:
             "settle_tol": self.settle_tol,
             "max_draws": self.max_draws,
             "include_sources": self.keeps_sources,
+            "output": 2,  # counterfactual episodes carry their coherent segments
             "sim": None if self.sim is None else self.sim.config(),
         }
 
@@ -174,11 +175,35 @@ class CausalResample:
         return self.generate(episodes)[0]
 
     # ---- online mode ---------------------------------------------------------------------------------
-    def sample(self, source: str, frames: Sequence[int], *, seed: int, epoch: int, index: int) -> np.ndarray:
+    def sample(
+        self,
+        source: str,
+        frames: Sequence[int],
+        *,
+        seed: int,
+        epoch: int,
+        index: int,
+        through: int | None = None,
+    ) -> np.ndarray:
         """Counterfactual states (len(frames), S) of frames of one source episode, for item `index` of
-        epoch `epoch`: the same arguments give the same states in any process."""
+        epoch `epoch`: the same arguments give the same states in any process. `through`: the last source
+        step of the item's action chunk; the counterfactual is validated at every step up to it."""
+        return self.draw(source, frames, seed=seed, epoch=epoch, index=index, through=through).states
+
+    def draw(
+        self,
+        source: str,
+        frames: Sequence[int],
+        *,
+        seed: int,
+        epoch: int,
+        index: int,
+        through: int | None = None,
+    ) -> Counterfactual:
+        """The counterfactual behind `sample`: its frames' states, the partitions resampled and their
+        donors, and (with `through`) every step it was validated at, with its states there."""
         rng = np.random.default_rng([seed, epoch, index, STREAM])
-        return self.bound.sampler.window(source, frames, rng).states
+        return self.bound.sampler.window(source, frames, rng, through=through)
 
 
 class _Bound:

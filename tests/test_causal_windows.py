@@ -1,0 +1,142 @@
+"""Coherent training windows over counterfactuals: no served frame stack or action chunk spans a cut where
+a resampled object would teleport, and online draws hold at every state their action chunk covers.
+Checked from the states alone, with plain MuJoCo calls."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from rocoda_torch.causal.output import SEGMENT_KEY
+from rocoda_torch.datasets import AugmentedDemoDataset
+from rocoda_torch.io import read_robomimic, write_robomimic
+from rocoda_torch.sim.boundary import make_env
+from rocoda_torch.sim.record import collect_expert_demos
+from rocoda_torch.transforms import CausalResample
+
+OBS, ACT = 3, 8
+CHUNK = 16  # the online test's action chunk (ACT and DiffusionPolicy use 16-100)
+
+
+@pytest.fixture(scope="module")
+def stack():
+    demos, _ = collect_expert_demos("stack_three", 6, seed=2, cameras=())
+    return demos
+
+
+@pytest.fixture(scope="module")
+def env(stack):
+    return make_env(stack)
+
+
+def object_positions(env, states: np.ndarray) -> np.ndarray:
+    """(T, n_objects, 3) read straight from the free joints' qpos."""
+    s = np.atleast_2d(states)
+    return np.stack([s[:, 1 + env.scene.object_qpos_slice(o).start :][:, :3] for o in env.objects], axis=1)
+
+
+def largest_recorded_step(env, episodes) -> float:
+    """The furthest any object moves in one control step in the source demos: a bound no real motion
+    breaks."""
+    return max(
+        float(np.linalg.norm(np.diff(object_positions(env, e.states), axis=0), axis=-1).max())
+        for e in episodes
+    )
+
+
+def in_segment(steps: np.ndarray, ids: np.ndarray, t: int) -> np.ndarray:
+    """Which of `steps` lie in the episode and in step t's segment."""
+    inside = (steps >= 0) & (steps < len(ids))
+    return inside & (ids[np.clip(steps, 0, len(ids) - 1)] == ids[t])
+
+
+def test_episode_counterfactuals_record_their_cuts_and_windows_respect_them(stack, env, tmp_path):
+    bound = largest_recorded_step(env, stack)
+    ds = AugmentedDemoDataset(
+        stack,
+        [CausalResample(num_per_episode=2)],
+        cameras=[],
+        obs_horizon=OBS,
+        action_horizon=ACT,
+        cache_dir=tmp_path,
+        progress=False,
+    )
+    cfs = [e for e in ds.episodes if e.provenance.augmentation == "CausalResample"]
+    assert cfs and all(SEGMENT_KEY in e.extras for e in cfs)
+    # The cuts are real: in some counterfactual an object jumps further than any recorded step at a cut,
+    # and never inside a segment.
+    jumps_at_cuts = 0
+    for e in cfs:
+        ids = np.asarray(e.extras[SEGMENT_KEY])
+        steps = np.linalg.norm(np.diff(object_positions(env, e.states), axis=0), axis=-1).max(axis=1)
+        inside = ids[1:] == ids[:-1]
+        assert np.all(steps[inside] <= bound + 1e-9), e.name
+        jumps_at_cuts += int(np.any(steps[~inside] > bound))
+    assert jumps_at_cuts > 0
+    # Every window: consecutive served frames move no object further than the bound, and the pad masks
+    # mark every frame and action step that the cut left out.
+    for i in range(len(ds)):
+        w = ds.index.window(i)
+        ep = ds.episodes[w.episode]
+        ids = np.asarray(ep.extras[SEGMENT_KEY]) if SEGMENT_KEY in ep.extras else np.zeros(len(ep), int)
+        frames = object_positions(env, ds.item_states(i))
+        assert np.all(np.linalg.norm(np.diff(frames, axis=0), axis=-1) <= bound + 1e-9), (ep.name, w.t)
+        raw_obs = np.arange(w.t - OBS + 1, w.t + 1)
+        raw_act = np.arange(w.t, w.t + ACT)
+        assert np.array_equal(w.obs_is_pad, ~in_segment(raw_obs, ids, w.t))
+        assert np.array_equal(w.action_is_pad, ~in_segment(raw_act, ids, w.t))
+    # Other tools read the cuts from the file.
+    path = tmp_path / "written.hdf5"
+    write_robomimic(ds.episodes, path)
+    back = read_robomimic(path)
+    assert np.array_equal(back[cfs[0].name].extras[SEGMENT_KEY], cfs[0].extras[SEGMENT_KEY])
+
+
+def touches_arm(
+    model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray, bodies: set[int], arm: set[int]
+):
+    data.qpos[:] = state[1 : 1 + model.nq]
+    mujoco.mj_forward(model, data)
+    for c in data.contact[: data.ncon]:
+        b1, b2 = int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])
+        if c.dist < 0 and ((b1 in bodies and b2 in arm) or (b2 in bodies and b1 in arm)):
+            return True
+    return False
+
+
+def test_online_draws_hold_through_the_action_chunk(stack, env):
+    transform = CausalResample(mode="online").prepare(stack)
+    model = env.model
+    data = mujoco.MjData(model)
+    arm = {b for b in range(model.nbody) if model.body(b).name.startswith("robot0_")}
+    body_of = {o: {model.body(o).id} for o in env.objects}
+    caught = 0
+    for index in range(1000):
+        ep = stack[index % len(stack)]
+        t = 5 + (7 * index) % (len(ep) - CHUNK - 6)
+        frames = np.arange(t - OBS + 1, t + 1)
+        source = np.asarray(ep.states)
+        kw = {"seed": 0, "epoch": 0, "index": index}
+        full = transform.draw(ep.name, frames, through=t + CHUNK - 1, **kw)
+        rows, states = full.covered
+        assert np.array_equal(rows, np.arange(frames[0], t + CHUNK))
+        moved = [o for o in env.objects if any(o in a.partition for a in full.assignments)]
+        bodies = set().union(*(body_of[o] for o in moved)) if moved else set()
+        assert not any(touches_arm(model, data, s, bodies, arm) for s in states), (ep.name, t)
+        # The draw that only looked at the frames: its objects may sit where the arm goes next.
+        shown = transform.draw(ep.name, frames, **kw)
+        if shown.assignments:
+            swapped = source[rows[0] : rows[-1] + 1].copy()
+            for a in shown.assignments:
+                for o in a.partition:
+                    sl = slice(
+                        1 + env.scene.object_qpos_slice(o).start, 1 + env.scene.object_qpos_slice(o).stop
+                    )
+                    swapped[:, sl] = shown.states[-1, sl]  # the shown pose, held through the chunk
+            obj = set().union(*(body_of[o] for a in shown.assignments for o in a.partition))
+            if any(touches_arm(model, data, s, obj, arm) for s in swapped[OBS:]):
+                caught += 1
+    # Draws that would have put an object in the arm's way inside the chunk exist, and the chunk-wide
+    # validation above never let one through.
+    assert caught > 0
