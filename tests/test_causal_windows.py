@@ -140,3 +140,34 @@ def test_online_draws_hold_through_the_action_chunk(stack, env):
     # Draws that would have put an object in the arm's way inside the chunk exist, and the chunk-wide
     # validation above never let one through.
     assert caught > 0
+
+
+def test_coda_baseline_resamples_every_step_without_a_physics_check(stack, env):
+    coda = CausalResample(num_per_episode=1, validate=False, coherent=False)
+    out, stats = coda.generate(stack, seed=0)
+    assert sum(stats.rejected.values()) == 0 and sum(stats.accepted.values()) > 0
+    model = env.model
+    data = mujoco.MjData(model)
+    bound = largest_recorded_step(env, stack)
+
+    def deep(states) -> int:
+        n = 0
+        for state in states:
+            data.qpos[:] = state[1 : 1 + model.nq]
+            mujoco.mj_forward(model, data)
+            n += any(-c.dist > 3e-3 for c in data.contact[: data.ncon])
+        return n
+
+    sunk = sunk_in_sources = jumps = 0
+    arm_q = [model.jnt_qposadr[j] for j in range(model.njnt) if model.joint(j).name.startswith("robot0_")]
+    for ep in out:
+        src = np.asarray(stack[ep.provenance.source_demo].states)
+        assert np.array_equal(ep.states[:, 1 + np.array(arm_q)], src[:, 1 + np.array(arm_q)])
+        jumps += int(
+            np.sum(np.linalg.norm(np.diff(object_positions(env, ep.states), axis=0), axis=-1) > bound)
+        )
+        sunk += deep(ep.states)
+        sunk_in_sources += deep(src)
+        # Its segments say what it is: cut nearly everywhere.
+        assert len(np.unique(ep.extras[SEGMENT_KEY])) > len(ep) // 4
+    assert sunk > sunk_in_sources and jumps > 0  # what the validated, coherent CausalResample never serves

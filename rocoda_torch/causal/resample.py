@@ -125,11 +125,15 @@ class CounterfactualSampler:
         phases: PhaseTable,
         graphs: CausalGraphs,
         scene: Scene,
-        validator: CounterfactualValidator,
+        validator: CounterfactualValidator | None,
         *,
         max_draws: int = 8,
+        coherent: bool = True,
     ) -> None:
+        """`validator=None` accepts every draw unchecked; `coherent=False` draws every step's partitions
+        afresh (both together: the CoDA baseline)."""
         self.graphs, self.scene, self.validator, self.max_draws = graphs, scene, validator, max_draws
+        self.coherent = coherent
         self.names = phases.comparable
         if len(self.names) < 2:
             raise ValueError(
@@ -183,7 +187,12 @@ class CounterfactualSampler:
         keys = {self.segments[source][self.frame_segment[source][t]].phases for t in rows}
         stat_key = self.segments[source][self.frame_segment[source][frames[-1]]].phases
         cf = Counterfactual(source, rows, self.states[source][rows].copy())
-        self._fill(cf, self.graphs.resampleable(keys), 0, len(rows), rng, stat_key)
+        if self.coherent:
+            self._fill(cf, self.graphs.resampleable(keys), 0, len(rows), rng, stat_key)
+        else:
+            for r, t in enumerate(rows):
+                seg = self.segments[source][self.frame_segment[source][t]]
+                self._fill(cf, self.graphs.resampleable([seg.phases]), r, r + 1, rng, seg.phases)
         if through is not None:
             picked = frames - rows[0]
             covered = cf.states
@@ -200,6 +209,10 @@ class CounterfactualSampler:
         previous: dict[Partition, str] = {}
         for seg in self.segments[source]:
             parts = self.graphs.resampleable([seg.phases])
+            if not self.coherent:  # every step on its own (CoDA)
+                for t in range(seg.start, seg.end):
+                    self._fill(cf, parts, t, t + 1, rng, seg.phases)
+                continue
             previous = self._fill(cf, parts, seg.start, seg.end, rng, seg.phases, prefer=previous)
         return cf
 
@@ -263,6 +276,8 @@ class CounterfactualSampler:
     def _validate(
         self, source: str, rows: np.ndarray, trial: np.ndarray, labels: np.ndarray, p: Partition, donor: str
     ) -> Verdict:
+        if self.validator is None:
+            return Verdict(True)
         for state in trial:
             verdict = self.validator.contacts_ok(state, labels)
             if not verdict.ok:
@@ -297,6 +312,7 @@ class CounterfactualSampler:
         falling (robosuite spawns objects above the table) is not expected to rest."""
         states = self.states[donor]
         dt = np.median(np.diff(states[:, 0])) if len(states) > 1 else 0.0
+        assert self.validator is not None
         settle_time = self.validator.settle_steps * self.scene.model.opt.timestep
         ahead = min(len(states) - 1, t + (max(1, int(np.ceil(settle_time / dt))) if dt > 0 else 1))
         out = []

@@ -52,7 +52,13 @@ class CausalResample:
         max_draws: int = 8,
         include_sources: bool = True,
         sim: SimOptions | None = None,
+        validate: bool = True,
+        coherent: bool = True,
     ) -> None:
+        """`validate=False, coherent=False` is the paper's CoDA baseline (Pitis et al. 2020, as RoCoDA
+        compares with it): every step's independent partitions are drawn afresh from a random donor at the
+        same progress through the same phase, and nothing is checked in MuJoCo, so objects may
+        interpenetrate and jump from step to step. Either switch alone is for ablations."""
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
         if num_per_episode < 1:
@@ -70,6 +76,8 @@ class CausalResample:
         # In a Dataset, the counterfactuals are added to the episodes they were drawn from.
         self.keeps_sources = include_sources
         self.sim = sim  # how to build the simulator of a recorded dataset (asset roots, overrides)
+        self.validate = validate
+        self.coherent = coherent
         self._bound: _Bound | None = None
 
     @property
@@ -93,6 +101,8 @@ class CausalResample:
             "max_draws": self.max_draws,
             "include_sources": self.keeps_sources,
             "output": 2,  # counterfactual episodes carry their coherent segments
+            "validate": self.validate,
+            "coherent": self.coherent,
             "sim": None if self.sim is None else self.sim.config(),
         }
 
@@ -102,7 +112,11 @@ class CausalResample:
 
     def __repr__(self) -> str:
         spec = "inferred" if self.spec is None else "declared"
-        return f"CausalResample(mode={self.mode!r}, spec={spec}, num_per_episode={self.num_per_episode})"
+        baseline = (
+            "" if self.validate and self.coherent else f", validate={self.validate}, coherent={self.coherent}"
+        )
+        n = self.num_per_episode
+        return f"CausalResample(mode={self.mode!r}, spec={spec}, num_per_episode={n}{baseline})"
 
     # ---- binding -------------------------------------------------------------------------------------
     def prepare(self, episodes: EpisodeSet, env: ControlledEnv | None = None) -> CausalResample:
@@ -238,7 +252,13 @@ class _Bound:
             settle_tol=t.settle_tol,
         )
         self.sampler = CounterfactualSampler(
-            episodes, self.phases, self.graphs, self.env.scene, validator, max_draws=t.max_draws
+            episodes,
+            self.phases,
+            self.graphs,
+            self.env.scene,
+            validator if t.validate else None,
+            max_draws=t.max_draws,
+            coherent=t.coherent,
         )
 
     def _check_phases_have_data(self) -> None:
