@@ -122,15 +122,22 @@ def test_declared_spec_round_trips_and_bad_specs_fail_at_construction(stack, sta
 
 
 # ---- counterfactuals -------------------------------------------------------------------------------------
-def _arm_columns(env: TaskEnv) -> np.ndarray:
+def _arm_columns(env: TaskEnv, *, fingers: bool = True) -> np.ndarray:
     m = env.model
     cols = []
     for ctrl in env.controllers.values():
-        q = np.r_[ctrl.qpos_idx, ctrl.finger_qpos_idx]
-        cols += (1 + q).tolist()
-        cols += (
-            1 + m.nq + np.r_[ctrl.dof_idx, [m.jnt_dofadr[j] for j in _finger_joints(env, ctrl)]]
-        ).tolist()
+        cols += (1 + ctrl.qpos_idx).tolist() + (1 + m.nq + ctrl.dof_idx).tolist()
+    if fingers:
+        cols += _finger_columns(env).tolist()
+    return np.array(cols)
+
+
+def _finger_columns(env: TaskEnv) -> np.ndarray:
+    m = env.model
+    cols = []
+    for ctrl in env.controllers.values():
+        cols += (1 + ctrl.finger_qpos_idx).tolist()
+        cols += (1 + m.nq + np.array([m.jnt_dofadr[j] for j in _finger_joints(env, ctrl)])).tolist()
     return np.array(cols)
 
 
@@ -145,12 +152,17 @@ def test_every_counterfactual_validates_and_keeps_the_arm_bit_identical(stack, s
     env = make_env(stack)
     validator = CounterfactualValidator(env.scene)
     index = {e.name: i for i, e in enumerate(env.scene.entities)}
-    arm_cols = _arm_columns(env)
+    joint_cols, finger_cols = _arm_columns(env, fingers=False), _finger_columns(env)
     changed = 0
     for ep in out:
         src = stack[ep.provenance.source_demo]
-        assert np.array_equal(ep.states[:, arm_cols], src.states[:, arm_cols])
+        assert np.array_equal(ep.states[:, joint_cols], src.states[:, joint_cols])
         assert np.array_equal(ep.actions, src.actions)
+        # Finger openings differ only where the gripper factorisation took them from a donor.
+        swapped = np.zeros(len(ep), dtype=bool)
+        for a in ep.provenance.params["gripper_assignments"]:
+            swapped[a["start"] : a["end"]] = True
+        assert np.array_equal(ep.states[~swapped][:, finger_cols], src.states[~swapped][:, finger_cols])
         for k, a in enumerate(ep.provenance.params["assignments"]):
             labels = np.full(len(env.scene.entities) + 1, -1)
             for e in a["partition"]:

@@ -150,12 +150,19 @@ def test_causal_resample_on_a_recorded_file_passes_a_plain_physics_check(recorde
     for cf in out:
         src = episodes[cf.provenance.source_demo]
         moved = np.any(cf.states != np.asarray(src.states), axis=0)
-        arm = [
-            model.jnt_qposadr[model.joint(j).id]
-            for j in range(model.njnt)
-            if model.joint(j).name.startswith(("robot0_", "gripper0_"))
-        ]
-        assert not moved[1 + np.array(arm)].any()  # arms and fingers bit-identical
+        joints = lambda prefix: (
+            1
+            + np.array(
+                [model.jnt_qposadr[j] for j in range(model.njnt) if model.joint(j).name.startswith(prefix)]
+            )
+        )
+        assert not moved[joints("robot0_")].any()  # the arm's joints bit-identical
+        # The fingers change only where the gripper factorisation took their opening from a donor.
+        swapped = np.zeros(len(cf), dtype=bool)
+        for a in cf.provenance.params["gripper_assignments"]:
+            swapped[a["start"] : a["end"]] = True
+        fingers = joints("gripper0_")
+        assert np.array_equal(cf.states[~swapped][:, fingers], np.asarray(src.states)[~swapped][:, fingers])
         changed += bool(moved.any())
         for a in cf.provenance.params["assignments"]:
             for state in cf.states[a["start"] : a["end"]]:
@@ -307,7 +314,41 @@ def test_a_users_success_check_replaces_the_learned_one():
 
     episodes = read_robomimic(FILES["panda"])
     out, report = SE3Retarget(1, max_attempts=2, sim=SimOptions(success=never)).generate(episodes)
-    assert len(out) == 0 and report.causes.get("task not achieved", 0) + sum(
-        n for c, n in report.causes.items() if "subtask" in c
-    ) == 2
+    assert (
+        len(out) == 0
+        and report.causes.get("task not achieved", 0)
+        + sum(n for c, n in report.causes.items() if "subtask" in c)
+        == 2
+    )
     assert SE3Retarget(1, sim=SimOptions(success=never)).config()["sim"]["success"].endswith(".never")
+
+
+def test_gripper_factorisation_changes_fingers_only_where_the_arm_touches_nothing():
+    episodes = read_robomimic(FILES["panda"])
+    out, _ = CausalResample(num_per_episode=2).generate(episodes, seed=0)
+    model = plain_model(FILES["panda"])
+    data = mujoco.MjData(model)
+    fingers = 1 + np.array(
+        [model.jnt_qposadr[model.joint(f"gripper0_right_finger_joint{i}").id] for i in (1, 2)]
+    )
+    joints = 1 + np.array([model.jnt_qposadr[model.joint(f"robot0_joint{i}").id] for i in range(1, 8)])
+    robot = {b for b in range(model.nbody) if model.body(b).name.startswith(("robot0_", "gripper0_"))}
+    cubes = {model.body("cubeA_main").id, model.body("cubeB_main").id}
+    differing = 0
+    for cf in out:
+        src = np.asarray(episodes[cf.provenance.source_demo].states)
+        assert np.array_equal(cf.states[:, joints], src[:, joints])
+        for t in np.flatnonzero(np.abs(cf.states[:, fingers] - src[:, fingers]).max(axis=1) > 0):
+            differing += np.abs(cf.states[t, fingers] - src[t, fingers]).max() > 1e-3
+            # At such a step the source's gripper touched no cube (so its opening was free to change) ...
+            data.qpos[:] = src[t, 1 : 1 + model.nq]
+            mujoco.mj_forward(model, data)
+            pairs = {
+                (int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2]))
+                for c in data.contact[: data.ncon]
+            }
+            assert not any((a in robot and b in cubes) or (b in robot and a in cubes) for a, b in pairs)
+            # ... and the new opening is a donor's recorded one at some step.
+            recorded = [np.asarray(d.states)[:, fingers] for d in episodes]
+            assert any(np.all(r == cf.states[t, fingers], axis=1).any() for r in recorded)
+    assert differing > 0

@@ -32,7 +32,18 @@ def counterfactual_episode(
     # cannot recompute are left out rather than kept stale.
     stale = set(env.stale_obs_keys())
     obs = {k: np.asarray(v) for k, v in source.obs.items() if np.ndim(v) < 3 and k not in stale}
-    obs.update(env.object_observations_of(states))
+    if cf.gripper:  # finger openings changed too: every key the simulator gives is recomputed
+        dg = source.datagen
+        eef = None if dg is None or dg.eef_pose is None else np.asarray(dg.eef_pose)
+        if eef is not None and eef.ndim == 3:
+            eef = eef[:, None]
+        if eef is None:  # the arm joints are the source's: the end effector's poses follow from them
+            eef = np.stack([_eef_at(env, state) for state in states])
+        obs.update(
+            {k: v for k, v in env.observations_of(states, eef).items() if k in obs or k not in source.obs}
+        )
+    else:
+        obs.update(env.object_observations_of(states))
     objects = env.object_poses_of(states)
     dg = source.datagen
     datagen = DatagenInfo(
@@ -45,6 +56,7 @@ def counterfactual_episode(
     record = {
         **params,
         "assignments": [dataclasses.asdict(a) for a in cf.assignments],
+        "gripper_assignments": [dataclasses.asdict(a) for a in cf.gripper],
         "kept_from_source": [list(p) for p in cf.kept],
     }
     return Episode(
@@ -68,3 +80,8 @@ def counterfactual_episode(
             seed=seed,
         ),
     )
+
+
+def _eef_at(env: ControlledEnv, state: np.ndarray) -> np.ndarray:
+    env.scene.set_pose_state(state)
+    return env.eef_poses()

@@ -14,6 +14,7 @@ from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
 from ..episodes import EpisodeSet
@@ -65,6 +66,8 @@ class Counterfactual:
     origins: dict[str, list[tuple[str, int]]] = field(default_factory=dict)
     # An item's window: every source step it was validated at and its states there (frames to chunk end).
     covered: tuple[np.ndarray, np.ndarray] | None = None
+    # Finger openings taken from another demo (gripper factorisation), as Assignments of "<arm>.fingers".
+    gripper: list[Assignment] = field(default_factory=list)
 
     def segments(self) -> np.ndarray:
         """(rows,) int: a new id wherever some object's state stops following one recorded demo's motion
@@ -129,11 +132,15 @@ class CounterfactualSampler:
         *,
         max_draws: int = 8,
         coherent: bool = True,
+        gripper: bool = False,
     ) -> None:
         """`validator=None` accepts every draw unchecked; `coherent=False` draws every step's partitions
-        afresh (both together: the CoDA baseline)."""
+        afresh (both together: the CoDA baseline). `gripper`: in joint segments where an arm touches no
+        object, its finger opening is taken from another demo's same segment too (the paper's gripper
+        factorisation), validated to add no contact of the arm."""
         self.graphs, self.scene, self.validator, self.max_draws = graphs, scene, validator, max_draws
         self.coherent = coherent
+        self.gripper = gripper
         self.names = phases.comparable
         if len(self.names) < 2:
             raise ValueError(
@@ -152,6 +159,25 @@ class CounterfactualSampler:
             idx = np.r_[1 + qp.start : 1 + qp.stop, 1 + m.nq + qv.start : 1 + m.nq + qv.stop]
             self._slices[name] = idx
         self._entity_index = {e.name: i for i, e in enumerate(scene.entities)}
+        self._fingers: dict[str, np.ndarray] = {}
+        self._free: dict[str, dict[str, np.ndarray]] = {}
+        if gripper:
+            for arm, spec in scene.arm_specs.items():
+                ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in spec.fingers]
+                q = [1 + int(m.jnt_qposadr[j]) for j in ids]
+                v = [1 + m.nq + int(m.jnt_dofadr[j]) for j in ids]
+                self._fingers[arm] = np.array(q + v, dtype=np.int64)
+            # Per source step: whether each arm touches an object (its finger opening then matters).
+            objects = np.array([e.kind == "object" for e in scene.entities] + [False])
+            for n in self.names:
+                touching = {arm: np.zeros(len(self.states[n]), dtype=bool) for arm in scene.arm_specs}
+                for t, state in enumerate(self.states[n]):
+                    pairs = scene.detect_contacts(state)
+                    for arm in scene.arm_specs:
+                        a = self._entity_index[arm]
+                        e1, e2 = pairs[:, 0].astype(int), pairs[:, 1].astype(int)
+                        touching[arm][t] = bool(np.any(((e1 == a) & objects[e2]) | ((e2 == a) & objects[e1])))
+                self._free[n] = {arm: ~v for arm, v in touching.items()}
         # Settling is checked once per (source segment, partition, donor), on the segment's first and last
         # frame with only that partition resampled: a pure function of its key, so caching it changes no
         # result, whatever the order of draws or the process.
@@ -189,6 +215,8 @@ class CounterfactualSampler:
         cf = Counterfactual(source, rows, self.states[source][rows].copy())
         if self.coherent:
             self._fill(cf, self.graphs.resampleable(keys), 0, len(rows), rng, stat_key)
+            if self._fingers and len(keys) == 1:  # one joint segment: one donor's finger motion throughout
+                self._fill_fingers(cf, 0, len(rows), rng)
         else:
             for r, t in enumerate(rows):
                 seg = self.segments[source][self.frame_segment[source][t]]
@@ -196,7 +224,7 @@ class CounterfactualSampler:
         if through is not None:
             picked = frames - rows[0]
             covered = cf.states
-            cf = Counterfactual(source, frames, covered[picked], cf.assignments, cf.kept)
+            cf = Counterfactual(source, frames, covered[picked], cf.assignments, cf.kept, gripper=cf.gripper)
             cf.covered = (rows, covered)
         return cf
 
@@ -206,6 +234,7 @@ class CounterfactualSampler:
         T = len(self.states[source])
         cf = Counterfactual(source, np.arange(T), self.states[source].copy())
         cf.origins = {name: [("", t) for t in range(T)] for name in self.scene.object_names}
+        cf.origins.update({f"{arm}.fingers": [("", t) for t in range(T)] for arm in self._fingers})
         previous: dict[Partition, str] = {}
         for seg in self.segments[source]:
             parts = self.graphs.resampleable([seg.phases])
@@ -214,7 +243,42 @@ class CounterfactualSampler:
                     self._fill(cf, parts, t, t + 1, rng, seg.phases)
                 continue
             previous = self._fill(cf, parts, seg.start, seg.end, rng, seg.phases, prefer=previous)
+            self._fill_fingers(cf, seg.start, seg.end, rng)
         return cf
+
+    def _fill_fingers(self, cf: Counterfactual, lo: int, hi: int, rng: np.random.Generator) -> None:
+        """Gripper factorisation over rows lo:hi of one joint segment: for each arm that touches no object
+        at any of these source steps, the finger opening of a donor at the same progress, kept only if it
+        gives the arm no contact that the counterfactual did not already have."""
+        rows = cf.frames[lo:hi]
+        others = [n for n in self.names if n != cf.source]
+        for arm, idx in self._fingers.items():
+            if not self._free[cf.source][arm][rows].all():
+                continue
+            a = self._entity_index[arm]
+            for donor in [others[i] for i in rng.permutation(len(others))][: self.max_draws]:
+                dframes = self.donor_frames(cf.source, rows, donor)
+                if dframes is None:
+                    continue
+                trial = cf.states[lo:hi].copy()
+                trial[:, idx] = self.states[donor][dframes][:, idx]
+                if np.array_equal(trial, cf.states[lo:hi]) or not all(
+                    self._touches(s, a) <= self._touches(b, a)
+                    for s, b in zip(trial, cf.states[lo:hi], strict=True)
+                ):
+                    continue
+                cf.states[lo:hi] = trial
+                cf.gripper.append(Assignment((f"{arm}.fingers",), donor, int(rows[0]), int(rows[-1]) + 1))
+                key = f"{arm}.fingers"
+                if key in cf.origins:
+                    cf.origins[key][lo:hi] = [(donor, int(f)) for f in dframes]
+                break
+
+    def _touches(self, state: np.ndarray, entity: int) -> set[int]:
+        """The entities (-1: the world) that `entity` is in contact with at `state`."""
+        pairs = self.scene.detect_contacts(state)
+        e1, e2 = pairs[:, 0].astype(int), pairs[:, 1].astype(int)
+        return set(e2[e1 == entity].tolist()) | set(e1[e2 == entity].tolist())
 
     def _fill(
         self,

@@ -54,11 +54,15 @@ class CausalResample:
         sim: SimOptions | None = None,
         validate: bool = True,
         coherent: bool = True,
+        gripper: bool = True,
     ) -> None:
         """`validate=False, coherent=False` is the paper's CoDA baseline (Pitis et al. 2020, as RoCoDA
         compares with it): every step's independent partitions are drawn afresh from a random donor at the
         same progress through the same phase, and nothing is checked in MuJoCo, so objects may
-        interpenetrate and jump from step to step. Either switch alone is for ablations."""
+        interpenetrate and jump from step to step. Either switch alone is for ablations. `gripper`: the
+        paper's gripper factorisation, on by default (not in the CoDA baseline): where an arm touches no
+        object for a whole joint segment, its finger opening comes from another demo's same segment too,
+        validated to add no contact; its joints and the actions stay the source's."""
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
         if num_per_episode < 1:
@@ -78,6 +82,7 @@ class CausalResample:
         self.sim = sim  # how to build the simulator of a recorded dataset (asset roots, overrides)
         self.validate = validate
         self.coherent = coherent
+        self.gripper = gripper
         self._bound: _Bound | None = None
 
     @property
@@ -103,6 +108,7 @@ class CausalResample:
             "output": 2,  # counterfactual episodes carry their coherent segments
             "validate": self.validate,
             "coherent": self.coherent,
+            "gripper": self.gripper,
             "sim": None if self.sim is None else self.sim.config(),
         }
 
@@ -259,6 +265,7 @@ class _Bound:
             validator if t.validate else None,
             max_draws=t.max_draws,
             coherent=t.coherent,
+            gripper=t.gripper and t.coherent and t.validate,
         )
 
     def _check_phases_have_data(self) -> None:
