@@ -171,3 +171,29 @@ def test_coda_baseline_resamples_every_step_without_a_physics_check(stack, env):
         # Its segments say what it is: cut nearly everywhere.
         assert len(np.unique(ep.extras[SEGMENT_KEY])) > len(ep) // 4
     assert sunk > sunk_in_sources and jumps > 0  # what the validated, coherent CausalResample never serves
+
+
+def test_settle_verdicts_computed_once_travel_to_workers_and_change_no_draw(stack):
+    import pickle
+
+    warm = CausalResample(mode="online").prepare(stack).warm_up()
+    keys = warm.bound.sampler.settle_keys()
+    assert len(warm._settles) == len(keys) > 0
+    copy = pickle.loads(pickle.dumps(warm))  # as a spawned DataLoader worker receives it
+    assert copy._bound is None and len(copy._settles) == len(keys)
+    copy.prepare(stack)
+    assert len(copy.bound.sampler._settle_cache) == len(keys)  # nothing to settle again
+    cold = CausalResample(mode="online").prepare(stack)
+    for index in range(40):
+        ep = stack[index % len(stack)]
+        t = 10 + index % (len(ep) - 30)
+        kw = {"seed": 3, "epoch": 1, "index": index, "through": t + 9}
+        assert np.array_equal(copy.sample(ep.name, [t - 1, t], **kw), cold.sample(ep.name, [t - 1, t], **kw))
+    copy.prepare(_fewer(stack))
+    assert len(copy._settles) == 0  # verdicts of another dataset do not carry over
+
+
+def _fewer(episodes):
+    from rocoda_torch.episodes import EpisodeSet
+
+    return EpisodeSet(list(episodes)[:-1], episodes.meta)

@@ -133,6 +133,7 @@ class CounterfactualSampler:
         max_draws: int = 8,
         coherent: bool = True,
         gripper: bool = False,
+        settle_cache: dict | None = None,
     ) -> None:
         """`validator=None` accepts every draw unchecked; `coherent=False` draws every step's partitions
         afresh (both together: the CoDA baseline). `gripper`: in joint segments where an arm touches no
@@ -181,7 +182,11 @@ class CounterfactualSampler:
         # Settling is checked once per (source segment, partition, donor), on the segment's first and last
         # frame with only that partition resampled: a pure function of its key, so caching it changes no
         # result, whatever the order of draws or the process.
-        self._settle_cache: dict[tuple[str, int, Partition, str], Verdict] = {}
+        # Shared with the transform that owns this sampler, so that verdicts computed in one process (the
+        # Dataset's, before its workers start) travel to the others.
+        self._settle_cache: dict[tuple[str, int, Partition, str], Verdict] = (
+            {} if settle_cache is None else settle_cache
+        )
 
     # ---- alignment -----------------------------------------------------------------------------------
     def donor_frames(self, source: str, frames: np.ndarray, donor: str) -> np.ndarray | None:
@@ -369,6 +374,26 @@ class CounterfactualSampler:
                     break
             self._settle_cache[key] = verdict
         return verdict
+
+    def settle_keys(self) -> list[tuple[str, int, Partition, str]]:
+        """Every (source, segment, partition, donor) whose settling a draw may need."""
+        keys = []
+        for source in self.names:
+            for i, seg in enumerate(self.segments[source]):
+                for p in self.graphs.resampleable([seg.phases]):
+                    keys += [(source, i, p, d) for d in self.names if d != source]
+        return keys
+
+    def precompute_settles(self, limit: int) -> int:
+        """Settle every key up front when there are at most `limit` of them (one MuJoCo settle each);
+        returns how many were computed (0 when over the limit: they are then settled as drawn)."""
+        keys = self.settle_keys()
+        if len(keys) > limit:
+            return 0
+        todo = [k for k in keys if k not in self._settle_cache]
+        for source, i, p, donor in todo:
+            self._segment_settles(source, i, p, donor)
+        return len(todo)
 
     def _at_rest_in(self, donor: str, t: int, objects: Sequence[str]) -> list[str]:
         """The objects that the donor's own recording shows staying put after frame t (over the settle

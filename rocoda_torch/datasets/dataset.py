@@ -107,6 +107,11 @@ class AugmentedDemoDataset(Dataset):
         if self.frame_source == "recorded" and self._flipped is None:
             self._flipped = self._detect_flip()
         self.online = self.transforms.of_stage("online")
+        if self.online:
+            # Bound here, in the main process, with their settle checks done once: workers start from them.
+            for t in self.online:
+                t.prepare(self.episodes, env=self._scene_env()).warm_up()
+            self._online_ready = True
         if obs_keys is not None:
             self.obs_keys = tuple(obs_keys)
         else:

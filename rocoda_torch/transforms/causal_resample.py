@@ -34,6 +34,9 @@ from ..sim.boundary import SimOptions, make_env
 from ..sim.env import ControlledEnv
 
 STREAM = 0xCA05  # random stream id of this transform, so its draws never coincide with another's
+# Online mode settles every (source, segment, partition, donor) up front when there are at most this many
+# (about a millisecond each); larger datasets settle them as they are drawn.
+SETTLE_PRECOMPUTE_LIMIT = 20_000
 
 
 class CausalResample:
@@ -84,6 +87,9 @@ class CausalResample:
         self.coherent = coherent
         self.gripper = gripper
         self._bound: _Bound | None = None
+        # Settle verdicts by (source, segment, partition, donor): kept on the transform (and pickled with
+        # it) so that DataLoader workers start from what the main process computed.
+        self._settles: dict = {}
 
     @property
     def stage(self) -> str:
@@ -127,7 +133,22 @@ class CausalResample:
     # ---- binding -------------------------------------------------------------------------------------
     def prepare(self, episodes: EpisodeSet, env: ControlledEnv | None = None) -> CausalResample:
         """Bind to a dataset: phases, graphs and the sampler. Raises on a spec that does not fit the data."""
-        self._bound = _Bound(self, episodes.without_frames(), env)
+        light = episodes.without_frames()
+        identity = (
+            tuple(light.names),
+            tuple(len(e) for e in light),
+            float(sum(e.states[0].sum() for e in light)),
+        )
+        if getattr(self, "_settles_of", None) != identity:  # verdicts of another dataset do not apply
+            self._settles, self._settles_of = {}, identity
+        self._bound = _Bound(self, light, env)
+        return self
+
+    def warm_up(self) -> CausalResample:
+        """Do once, in this process, the work every process's draws reuse: settle every (source, segment,
+        partition, donor) when there are few enough (`SETTLE_PRECOMPUTE_LIMIT`). The verdicts travel with
+        the transform to DataLoader workers, forked or spawned. Call after `prepare`."""
+        self.bound.precompute_settles()
         return self
 
     @property
@@ -266,7 +287,11 @@ class _Bound:
             max_draws=t.max_draws,
             coherent=t.coherent,
             gripper=t.gripper and t.coherent and t.validate,
+            settle_cache=t._settles,
         )
+
+    def precompute_settles(self, limit: int = SETTLE_PRECOMPUTE_LIMIT) -> int:
+        return self.sampler.precompute_settles(limit) if self.transform.validate else 0
 
     def _check_phases_have_data(self) -> None:
         for arm, n in self.phases.counts.items():

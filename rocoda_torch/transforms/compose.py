@@ -2,7 +2,9 @@
 
 Episode-stage transforms (`stage = "episode"`: SE3Retarget, CausalResample in episode mode) map episodes to
 new, simulator-validated episodes once, before training. Online transforms (`stage = "online"`:
-CausalResample in online mode) draw a fresh counterfactual of the states of every item. Sample-stage
+CausalResample in online mode) draw a fresh counterfactual of the states of every item: the Dataset calls
+`prepare(episodes, env=...)` and `warm_up()` once in its own process, `prepare` again in each worker, then
+`sample(source, frames, seed=, epoch=, index=, through=)` per item. Sample-stage
 transforms (`stage = "sample"`: ResizeCrop, ColorJitter, ProprioNoise, ...) map one rendered training
 sample to another on every `__getitem__`.
 """
