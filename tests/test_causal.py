@@ -224,8 +224,11 @@ def test_bad_spec_breaks_the_subtask_and_the_right_one_keeps_it(stack, stack_cr)
     assert np.mean(kept) >= 0.9
     # Declaring the grasp target green independent while the arm reaches for it is caught by re-execution.
     spec = stack_cr.graphs.to_spec()
+    assert CausalResample(spec).prepare(stack).bound.contradictions == []  # the inferred graph, declared
     spec["robot0"][0] = [["robot0"], ["cube_green"]]
-    bad = CausalResample(spec, num_per_episode=2).prepare(stack)
+    with pytest.warns(UserWarning, match="robot0 phase 0: the demos show robot0 in contact with cube_green"):
+        bad = CausalResample(spec, num_per_episode=2).prepare(stack)
+    assert len(bad.bound.contradictions) == 1
     cf, _ = bad.generate(stack, seed=11)
     moved = [
         ep

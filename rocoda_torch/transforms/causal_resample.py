@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -247,6 +248,23 @@ class CausalResample:
         return self.bound.sampler.window(source, frames, rng, through=through)
 
 
+def contradictions(declared: CausalGraphs, inferred: CausalGraphs) -> list[str]:
+    """Where the demos' contacts contradict a declared graph: an entity the arm's contacts reach in a
+    phase (the inferred group) that the declaration puts outside the arm's group, so it would be resampled
+    while the arm works with it."""
+    out = []
+    for arm in declared.arms:
+        for k in range(min(declared.phase_counts[arm], inferred.phase_counts[arm])):
+            mine = next(g for g in declared.arm_groups(arm, k) if arm in g)
+            seen = next(g for g in inferred.arm_groups(arm, k) if arm in g)
+            for e in sorted(seen - mine):
+                out.append(
+                    f"causal spec, {arm} phase {k}: the demos show {arm} in contact with {e} (directly or "
+                    f"through what it holds), declared independent of it"
+                )
+    return out
+
+
 class _Bound:
     """A CausalResample bound to one dataset and one simulator scene (one per process)."""
 
@@ -261,6 +279,7 @@ class _Bound:
         self.phases = segment(
             episodes, source=t.phases, min_steps=t.debounce_steps, signals=t.phase_signals or None
         )
+        self.contradictions: list[str] = []  # of a declared graph by the demos' contacts
         if isinstance(t.spec, CausalGraphs):
             self.graphs = t.spec
         elif t.spec is None:
@@ -270,6 +289,11 @@ class _Bound:
             self.graphs = CausalGraphs.declared(
                 t.spec, stateful_entities(episodes.meta), self.phases.arms, self.phases.counts
             )
+            self.contradictions = contradictions(
+                self.graphs, infer_graphs(episodes, self.phases, self.env.scene)
+            )
+            for line in self.contradictions:
+                warnings.warn(f"{episodes.path or 'episodes'}: {line}", stacklevel=3)
         # A counterfactual may sink into fixtures as deep as the recorded data does, no deeper.
         self.penetration_tol = max(t.penetration_tol, recorded_penetration(self.env.scene, episodes))
         validator = CounterfactualValidator(
