@@ -197,3 +197,23 @@ def _fewer(episodes):
     from rocoda_torch.episodes import EpisodeSet
 
     return EpisodeSet(list(episodes)[:-1], episodes.meta)
+
+
+def test_online_items_never_show_an_object_teleport(stack, env):
+    bound = largest_recorded_step(env, stack)
+    ds = AugmentedDemoDataset(
+        stack,
+        [CausalResample(mode="online")],
+        cameras=[],
+        obs_horizon=OBS,
+        action_horizon=ACT,
+        progress=False,
+    )
+    changed = 0
+    for i in range(0, len(ds), 3):
+        states = ds.item_states(i)
+        steps = np.linalg.norm(np.diff(object_positions(env, states), axis=0), axis=-1)
+        assert np.all(steps <= bound + 1e-9), i
+        w = ds.index.window(i)
+        changed += not np.array_equal(states, np.asarray(ds.episodes[w.episode].states)[w.obs_frames])
+    assert changed > len(ds) // 6  # most items are counterfactuals, and none of them jumps
