@@ -10,24 +10,9 @@ PYTHON=${PYTHON:-python3}
 VENV=${ROBOSUITE_VENV:-.venv-robosuite}
 PINS="robosuite==1.5.2 mujoco==3.3.7 numpy<2 h5py"
 
-GL_PACKAGES="libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri"
-gl_libs_present() {
-  if command -v dpkg-query >/dev/null; then
-    for p in $GL_PACKAGES; do
-      dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed' || return 1
-    done
-    return 0
-  fi
-  ldconfig -p 2>/dev/null | grep -q 'libOSMesa.so' && ldconfig -p 2>/dev/null | grep -q 'libEGL.so'
-}
-if ! gl_libs_present; then
-  echo "setup_robosuite_venv: installing the system GL libraries for offscreen rendering (osmesa, egl)"
-  if [ "$(id -u)" -eq 0 ]; then SUDO=""; elif command -v sudo >/dev/null; then SUDO="sudo"; else
-    echo "setup_robosuite_venv: need root (or sudo) to install $GL_PACKAGES" >&2; exit 1
-  fi
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $GL_PACKAGES >/dev/null
-fi
+# shellcheck source=scripts/gl_libs.sh
+. scripts/gl_libs.sh
+ensure_gl_libs setup_robosuite_venv
 
 if [ ! -x "$VENV/bin/python" ]; then
   "$PYTHON" -m venv "$VENV"

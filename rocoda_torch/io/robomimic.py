@@ -214,7 +214,7 @@ def infer_meta(env_args: dict[str, Any], episodes: list[Episode]) -> EpisodeMeta
     action_dim = int(first.actions.shape[1]) if first is not None and first.actions.ndim == 2 else 7
     if action_dim % len(arms):
         arms = arms[:1]
-    delta = _find_key(env_args, "control_delta")
+    delta = find_key(env_args, "control_delta")
     space = ActionSpace(
         kind="abs_eef" if delta is False else "delta_eef",
         arms=tuple(arms),
@@ -229,7 +229,7 @@ def infer_meta(env_args: dict[str, Any], episodes: list[Episode]) -> EpisodeMeta
     )
 
 
-def _find_key(tree: Any, key: str) -> Any:
+def find_key(tree: Any, key: str) -> Any:
     """The first value stored under `key` anywhere in nested dicts / lists (controller configs nest)."""
     if isinstance(tree, dict):
         if key in tree:
@@ -237,7 +237,7 @@ def _find_key(tree: Any, key: str) -> Any:
         tree = list(tree.values())
     if isinstance(tree, list):
         for item in tree:
-            found = _find_key(item, key)
+            found = find_key(item, key)
             if found is not None:
                 return found
     return None

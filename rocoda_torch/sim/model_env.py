@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 
 from ..episodes import EpisodeMeta, EpisodeSet
+from ..io.robomimic import find_key
 from .arms import ArmSpec
 from .env import ControlledEnv
 from .model_file import load_model
@@ -91,7 +92,7 @@ class ModelFileEnv(ControlledEnv):
         scene.visual.sitegroup[:] = 0
         space = meta.action_space
         kind = action_kind or space.kind
-        control_hz = float(_find(meta.env_args, "control_freq") or meta.control_hz or 20.0)
+        control_hz = float(find_key(meta.env_args, "control_freq") or meta.control_hz or 20.0)
         super().__init__(
             scene,
             action_kind=kind,
@@ -313,19 +314,6 @@ class ModelFileEnv(ControlledEnv):
     def stale_obs_keys(self) -> list[str]:
         """Recorded keys that cannot be recomputed at changed states."""
         return list(self.recipes.unexplained)
-
-
-def _find(tree: Any, key: str) -> Any:
-    if isinstance(tree, dict):
-        if key in tree:
-            return tree[key]
-        tree = list(tree.values())
-    if isinstance(tree, list):
-        for item in tree:
-            found = _find(item, key)
-            if found is not None:
-                return found
-    return None
 
 
 def _yaw(quat_wxyz: np.ndarray) -> float:
