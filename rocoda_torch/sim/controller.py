@@ -113,6 +113,8 @@ class ArmController:
         self._tau_hi = np.where(limited, rng[:, 1], np.inf)
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
+        self._jac = np.zeros((6, m.nv))  # translation rows, then rotation rows (torque drive)
+        self._pair = np.zeros((2, 6, 6))
         self._mass = np.zeros((m.nv, m.nv))
         self._mass_idx = (self.dof_idx[:, None] * m.nv + self.dof_idx[None, :]).ravel()  # the arm's block
         self._scratch = mujoco.MjData(m)  # for absolute-pose IK iterations, never stepped
@@ -221,19 +223,21 @@ class ArmController:
         if self.joint_goal is not None:
             kd = 2.0 * np.sqrt(JOINT_KP)
             return M @ (JOINT_KP * (self.joint_goal - q) - kd * qd) + bias
-        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.site)
-        J = np.concatenate((self._jacp[:, dof], self._jacr[:, dof]))
+        mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self.site)
+        J = self._jac[:, dof]
         R, G = d.site_xmat[self.site].reshape(3, 3), self.goal[:3, :3]
         e_pos = self.goal[:3, 3] - d.site_xpos[self.site]
         # robosuite's orientation error: half the sum of the cross products of current and goal axes.
         e_rot = 0.5 * (R[[1, 2, 0]] * G[[2, 0, 1]] - R[[2, 0, 1]] * G[[1, 2, 0]]).sum(axis=1)
         X = np.linalg.solve(M, J.T)  # M^-1 J^T
-        A = J @ X  # the inverse task-space inertia
-        # Position and orientation decoupled, each with its own task-space inertia (robosuite's default);
-        # the full one is for the null-space projection. One call inverts both: the inverse of the
-        # block-diagonal part is the two blocks' inverses.
-        blocks = A * _BLOCK_DIAGONAL
-        lam, lam_pr = np.linalg.inv(np.stack((A, blocks)) + _RIDGE_6)
+        # The inverse task-space inertia, then its block-diagonal part beside it: position and orientation
+        # decoupled, each with its own task-space inertia (robosuite's default), and the full one for the
+        # null-space projection. One call inverts both (the block-diagonal part's inverse is its blocks').
+        pair = self._pair
+        np.matmul(J, X, out=pair[0])
+        np.multiply(pair[0], _BLOCK_DIAGONAL, out=pair[1])
+        pair += _RIDGE_6
+        lam, lam_pr = np.linalg.inv(pair)
         lam_p, lam_r = lam_pr[:3, :3], lam_pr[3:, 3:]
         v = J @ qd
         kd = 2.0 * np.sqrt(OSC_KP)
