@@ -100,6 +100,28 @@ def test_an_interrupted_build_resumes_and_never_looks_complete(demos, tmp_path, 
     assert ds.cache.complete and len(ds.episodes) == 4
 
 
+def test_a_damaged_stage_file_is_rebuilt_from_the_stage_before(demos, tmp_path):
+    stages = [SE3Retarget(2), CausalResample(num_per_episode=1)]
+    first = AugmentedDemoDataset(demos, stages, cache_dir=tmp_path, progress=False)
+    stage = first.cache.stage_file(1)
+    data = stage.read_bytes()
+    stage.write_bytes(data[: len(data) // 2])  # a partial copy, a full disk
+    with pytest.warns(
+        UserWarning, match=r"stage 1 is damaged \(\d+ bytes, the build wrote \d+\); rebuilding it"
+    ):
+        again = AugmentedDemoDataset(demos, stages, cache_dir=tmp_path, progress=False)
+    assert again.cache.complete and again.cache._damage(1) is None  # rebuilt, and its marker matches it
+    assert [e.name for e in again.episodes] == [e.name for e in first.episodes]
+    for a, b in zip(first.episodes, again.episodes, strict=True):
+        assert np.array_equal(np.asarray(a.states), np.asarray(b.states))
+    # A same-size edit is caught by the digest.
+    raw = bytearray(stage.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    stage.write_bytes(bytes(raw))
+    with pytest.warns(UserWarning, match="SHA-256 differs"):
+        AugmentedDemoDataset(demos, stages, cache_dir=tmp_path, progress=False)
+
+
 def test_items_have_the_declared_shapes_and_pads(built):
     ds, _ = built
     item = ds.canonical_item(0)

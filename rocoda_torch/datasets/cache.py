@@ -2,13 +2,17 @@
 one robomimic HDF5 file per completed stage (states, actions, low-dim observations, datagen_info: no camera
 frames), so a second construction reuses it, a changed configuration builds anew, and an interrupted build
 resumes after its last completed stage. Every file is written under a temporary name and renamed when
-complete, and the manifest is written last: a folder without one is never taken as a finished cache."""
+complete, and the manifest is written last: a folder without one is never taken as a finished cache.
+Each stage's marker holds its file's size and SHA-256: a stage file damaged afterwards (a partial copy, a
+full disk, an edit) is found on load, reported with a warning and rebuilt from the stage before it."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +20,7 @@ import numpy as np
 
 from ..episodes import EpisodeSet
 from ..io.robomimic import read_robomimic, write_robomimic
+from ..io.validate import DatasetError
 
 FORMAT_VERSION = 1
 
@@ -74,19 +79,51 @@ class EpisodeCache:
         return self.dir / "manifest.json"
 
     def load_stage(self, i: int) -> EpisodeSet | None:
-        """Stage i's episodes if it completed (its file and its marker both exist), else None."""
-        if not (self.stage_file(i).exists() and self._marker(i).exists()):
+        """Stage i's episodes if it completed (its file and its marker both exist) and its file is sound,
+        else None (a damaged stage is removed, with a warning, so that the build makes it again)."""
+        path = self.stage_file(i)
+        if not (path.exists() and self._marker(i).exists()):
             return None
-        return read_robomimic(self.stage_file(i))
+        problem = self._damage(i)
+        if problem is None:
+            try:
+                return read_robomimic(path)
+            except DatasetError as exc:
+                problem = str(exc)
+        source = "the source" if i == 0 else f"stage {i - 1}"
+        warnings.warn(
+            f"cache {self.dir}: stage {i} is damaged ({problem}); rebuilding it from {source}", stacklevel=2
+        )
+        for stale in (self.manifest, self._marker(i), path):
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
+        return None
+
+    def _damage(self, i: int) -> str | None:
+        """Why stage i's file does not match its marker's size and digest (None: it does, or the marker
+        predates digests)."""
+        marker = json.loads(self._marker(i).read_text())
+        expected = marker.get("file")
+        if not expected:
+            return None
+        size = self.stage_file(i).stat().st_size
+        if size != expected["bytes"]:
+            return f"{size} bytes, the build wrote {expected['bytes']}"
+        if _sha256(self.stage_file(i)) != expected["sha256"]:
+            return "its SHA-256 differs from the one the build recorded"
+        return None
 
     def stage_report(self, i: int) -> dict[str, Any]:
-        return json.loads(self._marker(i).read_text())
+        """What stage i reported when it was built (its file's digest aside)."""
+        return {k: v for k, v in json.loads(self._marker(i).read_text()).items() if k != "file"}
 
     def save_stage(self, i: int, episodes: EpisodeSet, report: dict[str, Any]) -> EpisodeSet:
         self.dir.mkdir(parents=True, exist_ok=True)
-        write_robomimic(episodes, self.stage_file(i))
+        path = self.stage_file(i)
+        write_robomimic(episodes, path)
+        report = {**report, "file": {"bytes": path.stat().st_size, "sha256": _sha256(path)}}
         _atomic_write(self._marker(i), json.dumps(report, default=str, indent=1))
-        return read_robomimic(self.stage_file(i))
+        return read_robomimic(path)
 
     def finish(self, summary: dict[str, Any]) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -95,6 +132,14 @@ class EpisodeCache:
     @property
     def complete(self) -> bool:
         return self.manifest.exists()
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _atomic_write(path: Path, text: str) -> None:
