@@ -8,7 +8,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from rocoda_torch.datasets import AugmentedDemoDataset
-from rocoda_torch.io import DatasetError
+from rocoda_torch.io import DatasetError, write_robomimic
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.transforms import CausalResample, ColorJitter, ProprioNoise, ResizeCrop, SE3Retarget
 
@@ -330,3 +330,25 @@ def test_spawned_workers_build_their_own_scene_and_give_the_same_batch(built):
     assert torch.equal(here["images"]["agentview"], spawned["images"]["agentview"])
     assert torch.equal(here["obs"]["object"], spawned["obs"]["object"])  # the online draws agree too
     assert torch.equal(here["actions"], spawned["actions"])
+
+
+def test_a_read_only_source_folder_is_never_written_to(demos, tmp_path):
+    source_dir = tmp_path / "read_only"
+    source_dir.mkdir()
+    path = source_dir / "demos.hdf5"
+    write_robomimic(demos, path)
+    before = {p.name: p.stat().st_mtime_ns for p in source_dir.iterdir()}
+    source_dir.chmod(0o555)
+    path.chmod(0o444)
+    try:
+        ds = AugmentedDemoDataset(
+            path,
+            [CausalResample(num_per_episode=1)],
+            cameras=[],
+            cache_dir=tmp_path / "cache",
+            progress=False,
+        )
+        assert ds.cache.complete and len(ds) > 0 and ds.canonical_item(0)["actions"].shape[-1] == 7
+    finally:
+        source_dir.chmod(0o755)
+    assert {p.name: p.stat().st_mtime_ns for p in source_dir.iterdir()} == before
