@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from _plot import bar_chart
 from _report import pin_to_one_core, report, table
-from se3_speed import bare_physics_seconds
+from se3_speed import timed_trials
 
 from rocoda_torch.io import read_robomimic
 from rocoda_torch.sim.boundary import make_env
@@ -88,12 +88,7 @@ def main() -> None:
         cf = counterfactual_rate(episodes, per_episode)
         faces = int(env.model.nmeshface)
         r = SE3Retarget(attempts, mode="attempts").retargeter(episodes.without_frames())
-        start = time.perf_counter()
-        trials = [r.attempt(0, i) for i in range(attempts)]
-        elapsed = time.perf_counter() - start
-        steps = sum(t.steps for t in trials)
-        recorded = np.concatenate([t.episode.states for t in trials if t.success])
-        bare = bare_physics_seconds(r.env.model, recorded, r.env.substeps, steps)
+        trials, elapsed, bare = timed_trials(r, attempts)
         wins = sum(t.success for t in trials)
         causes = Counter(t.cause for t in trials if not t.success)
         rows.append(

@@ -38,6 +38,17 @@ def bare_physics_seconds(model: mujoco.MjModel, states: np.ndarray, substeps: in
     return (time.perf_counter() - start) * steps / len(states)
 
 
+def timed_trials(r, attempts: int) -> tuple[list, float, float]:
+    """Trials (0, i) for i < attempts of a Retargeter: the trials, their time, and the bare mj_step time of
+    the same number of control steps (from the successful trials' recorded states)."""
+    start = time.perf_counter()
+    trials = [r.attempt(0, i) for i in range(attempts)]
+    elapsed = time.perf_counter() - start
+    steps = sum(t.steps for t in trials)
+    recorded = np.concatenate([t.episode.states for t in trials if t.success])
+    return trials, elapsed, bare_physics_seconds(r.env.model, recorded, r.env.substeps, steps)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="a run of under a minute")
@@ -50,12 +61,8 @@ def main() -> None:
         demos, _ = collect_expert_demos(name, 10, seed=0, cameras=())
         se3 = SE3Retarget(attempts, mode="attempts")
         r = se3.retargeter(demos)
-        start = time.perf_counter()
-        trials = [r.attempt(0, i) for i in range(attempts)]
-        elapsed = time.perf_counter() - start
+        trials, elapsed, bare = timed_trials(r, attempts)
         steps = sum(t.steps for t in trials)
-        recorded = np.concatenate([t.episode.states for t in trials if t.success])
-        bare = bare_physics_seconds(r.env.model, recorded, r.env.substeps, steps)
         wins = sum(t.success for t in trials)
         causes = Counter(t.cause for t in trials if not t.success)
         rows.append(
