@@ -230,3 +230,20 @@ def test_subtasks_from_gripper_phases_with_inferred_targets(stack):
     assert len(out) == 3 and report.successes == 3
     with pytest.raises(ValueError, match="subtasks must be"):
         SE3Retarget(1, subtasks="signals")
+
+
+def test_kept_demos_end_with_the_tower_standing(stack):
+    """Checked from the stored states alone: at every kept demo's last state (and after its last action)
+    the three cubes stand in order, centred on each other and 2 x 0.021 m apart."""
+    out, _ = SE3Retarget(12).generate(stack, seed=7)
+    env = TaskEnv(make_task("stack_three"))
+    slices = [env.scene.object_qpos_slice(n) for n in ("cube_red", "cube_green", "cube_blue")]
+    for ep in out:
+        env.set_state(ep.states[0])
+        for a in ep.actions:
+            env.step(a)
+        for state in (ep.states[-1], env.get_state()):
+            red, green, blue = (state[1:][s][:3] for s in slices)
+            for lower, upper in ((red, green), (green, blue)):
+                assert np.linalg.norm(upper[:2] - lower[:2]) < 0.021, ep.name
+                assert abs(upper[2] - lower[2] - 0.042) < 0.004, ep.name
