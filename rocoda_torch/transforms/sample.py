@@ -253,6 +253,15 @@ class CameraTransform(SampleTransform):
     def check_shared(self, images: Mapping[str, torch.Tensor], names: list[str]) -> None:
         """Hook: raise if one parameter set cannot serve all ``names`` (e.g. different image sizes)."""
 
+    def eval_image(self, camera: str, images: torch.Tensor) -> torch.Tensor:
+        """What a policy trained through this transform sees at evaluation time, for `camera`'s
+        (..., 3, H, W) frames: unchanged by default (the unperturbed image is the centre of a jitter,
+        blur or permutation draw); transforms that change the geometry override it."""
+        return images
+
+    def touches(self, camera: str) -> bool:
+        return self.cameras is None or camera in self.cameras
+
     def sample_params(self, item: Mapping[str, Any]) -> dict[str, Any]:
         generator = item_generator(item)
         images = _images_of(item, self)
@@ -309,6 +318,20 @@ class ResizeCrop(CameraTransform):
 
     def output_size(self, image: torch.Tensor) -> tuple[int, int]:
         return self.size or (int(image.shape[-2]), int(image.shape[-1]))
+
+    def eval_image(self, camera: str, images: torch.Tensor) -> torch.Tensor:
+        """The centred crop of the mean training area (robomimic's CropRandomizer also centres its crop
+        at evaluation), resized as in training."""
+        if not self.touches(camera):
+            return images
+        h, w = int(images.shape[-2]), int(images.shape[-1])
+        side = math.sqrt(sum(self.scale) / 2)
+        ch, cw = max(1, round(h * side)), max(1, round(w * side))
+        out_h, out_w = self.output_size(images)
+        shrinks = ch > out_h or cw > out_w
+        return F.resized_crop(
+            images, (h - ch) // 2, (w - cw) // 2, ch, cw, [out_h, out_w], antialias=self.antialias and shrinks
+        )
 
     def check_shared(self, images: Mapping[str, torch.Tensor], names: list[str]) -> None:
         sizes = {tuple(images[n].shape[-2:]) for n in names}

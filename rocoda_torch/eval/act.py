@@ -1,0 +1,223 @@
+"""A compact ACT (Zhao et al. 2023, "Learning Fine-Grained Bimanual Manipulation with Low-Cost Hardware"),
+sized for CPUs.
+
+- A CVAE encoder (transformer encoder over [CLS, proprio, action chunk]) gives a latent style variable z
+  during training; at inference z = 0 (the prior's mean), as in ACT.
+- The policy: a transformer encoder over [z, one token per low-dim key, image feature tokens], a
+  transformer decoder whose `chunk` learned queries attend to it, and a linear action head.
+- Loss: L1 between normalised actions and the prediction over the steps that are not padding, plus
+  `kl_weight` (10, as ACT) times the KL divergence of the latent.
+- Images: one small conv backbone shared by the cameras (trained from scratch: no pretrained weights can
+  be downloaded here), a learned embedding per camera and per feature-map position. ACT uses a ResNet18;
+  at 64-84 px on a CPU that costs several times more than everything else together.
+- One decoder layer by default: ACT's released code builds several but only the first one's output
+  reaches the action head (a known bug); `dec_layers` > 1 stacks real layers.
+
+With `cameras=()` it is the low-dim variant (proprio and object poses as tokens).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .policy import Normalizer, Policy
+
+
+class ConvBackbone(nn.Module):
+    """(N, 3, H, W) in [0, 1] -> (N, d_model, H/16, W/16): four stride-2 convolutions with GroupNorm."""
+
+    def __init__(self, d_model: int, width: int = 32) -> None:
+        super().__init__()
+        chans = (3, width, 2 * width, 4 * width, d_model)
+        layers: list[nn.Module] = []
+        for i in range(4):
+            k = 5 if i == 0 else 3
+            layers += [
+                nn.Conv2d(chans[i], chans[i + 1], k, stride=2, padding=k // 2),
+                nn.GroupNorm(8, chans[i + 1]),
+                nn.ReLU(inplace=True),
+            ]
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net((images - 0.5) / 0.25)
+
+
+def feature_grid(image_size: Sequence[int]) -> tuple[int, int]:
+    h, w = image_size
+    for _ in range(4):
+        h, w = (h + 1) // 2, (w + 1) // 2
+    return h, w
+
+
+class ACTPolicy(Policy):
+    name = "act"
+
+    def __init__(
+        self,
+        *,
+        obs_keys: Sequence[str],
+        obs_dims: Mapping[str, int],
+        action_dim: int,
+        cameras: Sequence[str] = (),
+        image_size: Sequence[int] = (64, 64),
+        chunk: int = 20,
+        d_model: int = 128,
+        heads: int = 4,
+        enc_layers: int = 2,
+        dec_layers: int = 1,
+        cvae_layers: int = 2,
+        ff_dim: int = 512,
+        latent_dim: int = 32,
+        dropout: float = 0.1,
+        kl_weight: float = 10.0,
+        backbone_width: int = 32,
+        obs_horizon: int = 1,
+    ) -> None:
+        super().__init__(obs_keys=obs_keys, cameras=cameras, chunk=chunk, obs_horizon=obs_horizon)
+        if not obs_keys and not cameras:
+            raise ValueError("ACTPolicy needs at least one low-dim key or camera")
+        self._config = {
+            "obs_keys": list(obs_keys),
+            "obs_dims": {k: int(obs_dims[k]) for k in obs_keys},
+            "action_dim": int(action_dim),
+            "cameras": list(cameras),
+            "image_size": [int(v) for v in image_size],
+            "chunk": int(chunk),
+            "d_model": d_model,
+            "heads": heads,
+            "enc_layers": enc_layers,
+            "dec_layers": dec_layers,
+            "cvae_layers": cvae_layers,
+            "ff_dim": ff_dim,
+            "latent_dim": latent_dim,
+            "dropout": dropout,
+            "kl_weight": kl_weight,
+            "backbone_width": backbone_width,
+            "obs_horizon": obs_horizon,
+        }
+        self.action_dim = int(action_dim)
+        self.latent_dim = latent_dim
+        self.kl_weight = kl_weight
+        dims = {**{k: int(obs_dims[k]) for k in obs_keys}, "actions": self.action_dim}
+        self.normalizer = Normalizer(self.obs_keys, dims)
+
+        def layer_stack(n: int) -> nn.TransformerEncoder:
+            layer = nn.TransformerEncoderLayer(
+                d_model, heads, ff_dim, dropout, batch_first=True, norm_first=True
+            )
+            return nn.TransformerEncoder(layer, n, enable_nested_tensor=False)
+
+        # CVAE encoder: [CLS, key tokens, action tokens].
+        self.cvae_cls = nn.Parameter(torch.zeros(1, 1, d_model))
+        self.cvae_keys = nn.ModuleDict({_mod(k): nn.Linear(dims[k], d_model) for k in self.obs_keys})
+        self.cvae_action = nn.Linear(self.action_dim, d_model)
+        self.cvae_pos = nn.Parameter(torch.zeros(1, 1 + len(self.obs_keys) + self.chunk, d_model))
+        self.cvae = layer_stack(cvae_layers)
+        self.latent_out = nn.Linear(d_model, 2 * latent_dim)
+
+        # Policy encoder: [z, key tokens, image tokens].
+        self.latent_in = nn.Linear(latent_dim, d_model)
+        self.key_in = nn.ModuleDict({_mod(k): nn.Linear(dims[k], d_model) for k in self.obs_keys})
+        self.token_type = nn.Parameter(torch.zeros(1, 1 + len(self.obs_keys), d_model))
+        if self.cameras:
+            self.backbone = ConvBackbone(d_model, backbone_width)
+            gh, gw = feature_grid(image_size)
+            self.image_pos = nn.Parameter(torch.zeros(1, len(self.cameras), gh * gw, d_model))
+        self.encoder = layer_stack(enc_layers)
+        dec_layer = nn.TransformerDecoderLayer(
+            d_model, heads, ff_dim, dropout, batch_first=True, norm_first=True
+        )
+        self.decoder = nn.TransformerDecoder(dec_layer, dec_layers, norm=nn.LayerNorm(d_model))
+        self.queries = nn.Parameter(torch.zeros(1, self.chunk, d_model))
+        self.action_head = nn.Linear(d_model, self.action_dim)
+        for p in (self.cvae_cls, self.cvae_pos, self.token_type, self.queries):
+            nn.init.normal_(p, std=0.02)
+        if self.cameras:
+            nn.init.normal_(self.image_pos, std=0.02)
+
+    def config(self) -> dict[str, Any]:
+        return dict(self._config)
+
+    # ---- pieces --------------------------------------------------------------------------------------
+    def _keys(self, obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Each key's current (last) frame, normalised: (B, D)."""
+        out = {}
+        for k in self.obs_keys:
+            if k not in obs:
+                raise KeyError(f"the batch has no observation {k!r} (it has {sorted(obs)})")
+            out[k] = self.normalizer.normalize(k, obs[k][:, -1].float())
+        return out
+
+    def _context(self, batch: Mapping[str, Any], z: torch.Tensor) -> torch.Tensor:
+        keys = self._keys(batch["obs"])
+        tokens = [self.latent_in(z)[:, None]]
+        tokens += [self.key_in[_mod(k)](keys[k])[:, None] for k in self.obs_keys]
+        context = torch.cat(tokens, 1) + self.token_type
+        if self.cameras:
+            frames = torch.stack([batch["images"][c][:, -1] for c in self.cameras], 1)  # (B, C, 3, H, W)
+            b, c = frames.shape[:2]
+            feats = self.backbone(frames.flatten(0, 1).float())  # (B*C, d, h, w)
+            feats = feats.flatten(2).transpose(1, 2).unflatten(0, (b, c))  # (B, C, h*w, d)
+            if feats.shape[2] != self.image_pos.shape[2]:
+                raise ValueError(
+                    f"images of {tuple(frames.shape[-2:])} px give {feats.shape[2]} feature tokens; the "
+                    f"policy was built for {self._config['image_size']}"
+                )
+            context = torch.cat((context, (feats + self.image_pos).flatten(1, 2)), 1)
+        return self.encoder(context)
+
+    def _decode(self, memory: torch.Tensor) -> torch.Tensor:
+        queries = self.queries.expand(memory.shape[0], -1, -1)
+        return self.action_head(self.decoder(queries, memory))
+
+    # ---- the interface -------------------------------------------------------------------------------
+    def compute_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        actions = self.normalizer.normalize("actions", batch["actions"].float())
+        if actions.shape[1] != self.chunk:
+            raise ValueError(
+                f"the batch's action chunk has {actions.shape[1]} steps, the policy {self.chunk}"
+            )
+        pad = batch["action_is_pad"].bool()
+        keys = self._keys(batch["obs"])
+        b = actions.shape[0]
+        tokens = [self.cvae_cls.expand(b, -1, -1)]
+        tokens += [self.cvae_keys[_mod(k)](keys[k])[:, None] for k in self.obs_keys]
+        tokens.append(self.cvae_action(actions))
+        mask = torch.cat((torch.zeros(b, 1 + len(self.obs_keys), dtype=torch.bool), pad.cpu()), 1)
+        encoded = self.cvae(
+            torch.cat(tokens, 1) + self.cvae_pos, src_key_padding_mask=mask.to(actions.device)
+        )
+        mu, logvar = self.latent_out(encoded[:, 0]).chunk(2, -1)
+        z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+        pred = self._decode(self._context(batch, z))
+        valid = (~pad).unsqueeze(-1).float()
+        l1 = (F.l1_loss(pred, actions, reduction="none") * valid).sum() / (valid.sum() * self.action_dim)
+        kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
+        loss = l1 + self.kl_weight * kl
+        return loss, {"loss": float(loss.detach()), "l1": float(l1.detach()), "kl": float(kl.detach())}
+
+    @torch.no_grad()
+    def predict_chunk(self, obs: Mapping[str, Any]) -> torch.Tensor:
+        b = (
+            next(iter(obs["obs"].values())).shape[0]
+            if obs.get("obs")
+            else obs["images"][self.cameras[0]].shape[0]
+        )
+        device = self.queries.device
+        z = torch.zeros(b, self.latent_dim, device=device)
+        pred = self._decode(self._context(obs, z))
+        return self.normalizer.denormalize("actions", pred)
+
+
+def _mod(key: str) -> str:
+    # ModuleDict keys may not contain dots.
+    return key.replace(".", "_")
+
+
+__all__ = ["ACTPolicy", "ConvBackbone"]

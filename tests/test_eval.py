@@ -1,0 +1,286 @@
+"""The policy harness: training lowers the loss and resumes exactly, checkpoints load without unpickling,
+`rocoda eval` runs seeded rollouts in the task the data came from, and user errors are one line."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rocoda_torch.cli import main
+from rocoda_torch.eval import ACTPolicy, TemporalEnsembler, TrainConfig
+from rocoda_torch.eval.config import ConfigError, load_config
+from rocoda_torch.eval.rollout import ROLLOUT_STREAM, run_rollouts
+from rocoda_torch.eval.train import build_dataset, load_checkpoint, policy_from_checkpoint, train
+from rocoda_torch.sim.record import episode_rng
+from rocoda_torch.sim.task_env import TaskEnv
+from rocoda_torch.sim.tasks import make_task
+from rocoda_torch.transforms import ResizeCrop
+
+
+def small_config(tmp_path, **overrides) -> TrainConfig:
+    data = {
+        "source": {"task": "pick_place", "num_demos": 3, "seed": 0},
+        "pipeline": [],
+        "cameras": [],
+        "policy": {"name": "act", "chunk": 8, "d_model": 32, "ff_dim": 64, "heads": 2, "enc_layers": 1},
+        "steps": 40,
+        "batch_size": 16,
+        "lr": 1e-3,
+        "lr_schedule": "constant",
+        "num_workers": 0,
+        "num_build_workers": 0,
+        "checkpoint_every": 20,
+        "cache_dir": str(tmp_path.parent / "eval_cache"),
+    }
+    data.update(overrides)
+    return TrainConfig.from_dict(data, where="test")
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A low-dim ACT trained 40 steps on three pick_place demos (a few seconds)."""
+    root = tmp_path_factory.mktemp("trained")
+    run = root / "run"
+    summary = train(small_config(root), run, progress=False)
+    return run, summary
+
+
+def test_training_lowers_the_loss_and_writes_checkpoints(trained):
+    run, summary = trained
+    assert summary["steps"] == 40
+    log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [40]
+    assert summary["final_loss"] < 0.6 * float(np.mean(summary["first_losses"]))
+    names = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert names == ["step_0000020.pt", "step_0000040.pt"]
+
+
+def test_checkpoint_holds_only_tensors_and_plain_values(trained):
+    run, _ = trained
+    path = run / "checkpoints" / "step_0000040.pt"
+    raw = torch.load(path, weights_only=True)  # refuses anything that would need unpickling code
+
+    def plain(x) -> bool:
+        if isinstance(x, dict):
+            return all(isinstance(k, (str, int)) and plain(v) for k, v in x.items())
+        if isinstance(x, (list, tuple)):
+            return all(plain(v) for v in x)
+        return x is None or isinstance(x, (torch.Tensor, str, int, float, bool))
+
+    assert plain(raw)
+    assert json.loads(raw["train_config"])["steps"] == 40
+    ckpt = load_checkpoint(path)
+    policy = policy_from_checkpoint(ckpt)
+    assert isinstance(policy, ACTPolicy)
+    # The rebuilt policy predicts in the dataset's action units from a plain observation batch.
+    obs = {"obs": {k: torch.zeros(2, 1, d) for k, d in ckpt["policy_config"]["obs_dims"].items()}}
+    chunk = policy.predict_chunk(obs)
+    assert chunk.shape == (2, 8, 7) and torch.isfinite(chunk).all()
+
+
+def test_a_run_stopped_and_resumed_equals_the_uninterrupted_run(tmp_path, trained):
+    run, _ = trained
+    resumed = tmp_path / "resumed"
+    cfg = small_config(run.parent)  # the same config (and data cache) as the fixture's run
+    first = train(cfg, resumed, progress=False, stop_after=20)
+    assert first["steps"] == 20 and not (resumed / "summary.json").exists()
+    train(cfg, resumed, progress=False)
+    a = torch.load(run / "checkpoints" / "step_0000040.pt", weights_only=True)["model"]
+    b = torch.load(resumed / "checkpoints" / "step_0000040.pt", weights_only=True)["model"]
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (resumed / "summary.json").exists()
+
+
+def test_a_run_folder_of_another_config_is_refused(tmp_path, trained):
+    run, _ = trained
+    other = small_config(run.parent, steps=41)
+    with pytest.raises(ConfigError, match="different config"):
+        train(other, run, progress=False)
+
+
+def test_eval_command_reports_a_success_rate_and_the_same_seed_gives_the_same_result(trained, capsys):
+    run, _ = trained
+    ckpt = str(run / "checkpoints" / "step_0000040.pt")
+    outs = []
+    for _ in range(2):
+        assert (
+            main(
+                ["eval", ckpt, "--rollouts", "3", "--batch", "3", "--horizon", "60", "--quiet", "--seed", "5"]
+            )
+            == 0
+        )
+        out = capsys.readouterr().out
+        assert "RESULT success_rate=" in out
+        outs.append(json.loads((run / "eval_in_distribution_seed5.json").read_text()))
+    for o in outs:
+        o.pop("rollout_steps_per_s")
+    assert outs[0] == outs[1]
+    assert outs[0]["rollouts"] == 3 and 0.0 <= outs[0]["success_rate"] <= 1.0
+    assert set(outs[0]["signal_rates"]) == {"grasp", "place"}
+
+
+class StillPolicy(ACTPolicy):
+    """Holds the arm where it is with the gripper open: can never succeed."""
+
+    def predict_chunk(self, obs):
+        b = next(iter(obs["obs"].values())).shape[0]
+        actions = torch.zeros(b, self.chunk, self.action_dim)
+        actions[..., -1] = -1.0
+        return actions
+
+
+def test_rollouts_score_a_policy_that_does_nothing_as_failing_at_the_horizon():
+    policy = StillPolicy(obs_keys=["robot0_eef_pos"], obs_dims={"robot0_eef_pos": 3}, action_dim=7, chunk=4)
+    results = run_rollouts(
+        policy,
+        task="pick_place",
+        task_config={},
+        action_kind="delta_eef",
+        image_size=(64, 64),
+        num_rollouts=2,
+        horizon=30,
+        batch=2,
+    )
+    assert results.success == [False, False]
+    assert results.steps == [30, 30]
+    assert results.env_steps == 60
+    assert results.signals == {"grasp": [False, False], "place": [False, False]}
+
+
+def test_rollout_scenes_are_not_the_training_scenes():
+    """Rollouts draw initial scenes on their own stream: none equals an expert demo's start."""
+    env = TaskEnv(make_task("pick_place"))
+    train_starts = [env.reset(episode_rng(0, i)) for i in range(20)]
+    eval_starts = [env.reset(np.random.default_rng([0, i, ROLLOUT_STREAM])) for i in range(20)]
+    gaps = [np.abs(a - b).max() for a in train_starts for b in eval_starts]
+    assert min(gaps) > 1e-3
+
+
+def test_quaternion_observations_get_one_sign():
+    from rocoda_torch.eval.policy import Normalizer
+
+    n = Normalizer(
+        ["robot0_eef_quat", "robot0_eef_pos"], {"robot0_eef_quat": 4, "robot0_eef_pos": 3, "actions": 2}
+    )
+    stats = {
+        "robot0_eef_quat": {
+            "mean": torch.zeros(4),
+            "std": torch.ones(4),
+            "min": -torch.tensor([1.0, 0.2, 0.1, 0.05]),
+            "max": torch.tensor([1.0, 0.2, 0.1, 0.05]),
+        },
+        "robot0_eef_pos": {
+            "mean": torch.ones(3),
+            "std": 2 * torch.ones(3),
+            "min": torch.zeros(3),
+            "max": torch.ones(3),
+        },
+        "actions": {
+            "mean": torch.zeros(2),
+            "std": torch.ones(2),
+            "min": torch.zeros(2),
+            "max": torch.ones(2),
+        },
+    }
+    n.fit(stats)
+    q = torch.tensor([[0.99, 0.1, 0.0, 0.02], [-0.99, -0.1, 0.0, -0.02]])  # one rotation, two signs
+    out = n.normalize("robot0_eef_quat", q)
+    assert torch.equal(out[0], out[1]) and torch.equal(out[0], q[0])
+    assert torch.allclose(
+        n.normalize("robot0_eef_pos", torch.tensor([3.0, 1.0, -1.0])), torch.tensor([1.0, 0.0, -1.0])
+    )
+
+
+def test_temporal_ensembling_weights_the_oldest_prediction_most():
+    ens = TemporalEnsembler(chunk=3, k=0.5)
+    first = torch.tensor([[[1.0], [2.0], [3.0]]])
+    second = torch.tensor([[[10.0], [20.0], [30.0]]])
+    assert ens(first).item() == pytest.approx(1.0)
+    # step 1: the first prediction's entry 1 (2.0, weight 1) and the second's entry 0 (10.0, weight e^-0.5)
+    w = math.exp(-0.5)
+    assert ens(second).item() == pytest.approx((2.0 + w * 10.0) / (1 + w))
+
+
+def test_resize_crop_evaluates_on_the_centred_mean_crop():
+    crop = ResizeCrop(scale=(0.64, 0.64))  # a 0.8 x 0.8 box, always
+    image = torch.zeros(1, 3, 20, 20)
+    image[..., 2:18, 2:18] = 1.0  # the centred 16 x 16 box
+    out = crop.eval_image("agentview", image)
+    assert out.shape == image.shape
+    assert torch.allclose(out, torch.ones_like(out), atol=1e-6)
+    assert torch.equal(ResizeCrop(cameras=["other"]).eval_image("agentview", image), image)
+
+
+def test_config_errors_name_the_file_and_key(tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"source": {"task": "pick_place"}, "stepz": 3}))
+    with pytest.raises(ConfigError, match=r"bad\.json: unknown key 'stepz'"):
+        load_config(path)
+    path.write_text(json.dumps({"source": {"task": "nope"}}))
+    with pytest.raises(ConfigError, match="source task 'nope' is not a built-in task"):
+        load_config(path)
+    path.write_text(json.dumps({"source": {"file": "missing.hdf5"}, "steps": 0}))
+    with pytest.raises(ConfigError, match="'steps' must be a positive integer"):
+        load_config(path)
+    path.write_text("{not json")
+    with pytest.raises(ConfigError, match="not a valid JSON file"):
+        load_config(path)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["train", "/nonexistent/config.json", "--out", "/tmp/x"], "no such config file"),
+        (["eval", "/nonexistent/ckpt.pt"], "no such checkpoint"),
+        (["eval", "__file__", "--rollouts", "1"], "not a rocoda policy checkpoint"),
+    ],
+)
+def test_cli_user_errors_are_one_line_with_status_2(argv, message, capsys):
+    argv = [__file__ if a == "__file__" else a for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err and err.startswith("rocoda: error:")
+
+
+def test_an_ood_variant_of_a_task_without_it_is_a_one_line_error(tmp_path, capsys, trained):
+    run, _ = trained
+    ckpt = load_checkpoint(run / "checkpoints" / "step_0000040.pt")
+    assert ckpt["data"]["task"] == "pick_place"
+    cfg = small_config(tmp_path, source={"task": "stack_three", "num_demos": 2, "seed": 0}, steps=1)
+    train(cfg, tmp_path / "stack", progress=False)
+    status = main(["eval", str(tmp_path / "stack/checkpoints/step_0000001.pt"), "--variant", "ood_texture"])
+    assert status == 2
+    assert "exists for pick_place only" in capsys.readouterr().err
+
+
+def test_an_image_policy_trains_through_a_dataloader_with_workers(tmp_path):
+    cfg = small_config(
+        tmp_path,
+        cameras=["agentview"],
+        image_size=32,
+        pipeline=[{"name": "ResizeCrop"}, {"name": "ColorJitter", "for_task": True}],
+        steps=4,
+        batch_size=8,
+        num_workers=1,
+        checkpoint_every=4,
+    )
+    summary = train(cfg, tmp_path / "img", progress=False)
+    assert summary["steps"] == 4 and math.isfinite(summary["final_loss"])
+    dataset = build_dataset(cfg, progress=False)
+    assert dataset.cameras == ("agentview",)
+    results = run_rollouts(
+        policy_from_checkpoint(load_checkpoint(summary["checkpoint"])),
+        task="pick_place",
+        task_config={},
+        action_kind="delta_eef",
+        image_size=(32, 32),
+        num_rollouts=1,
+        horizon=5,
+        batch=1,
+    )
+    assert len(results.frames) == 5 and results.frames[0].shape == (32, 32, 3)
