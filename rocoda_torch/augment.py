@@ -21,7 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from .backends import Backend
 from .episodes import Episode, EpisodeSet
+from .errors import UsageError
 from .io.robomimic import read_robomimic, write_robomimic
 from .progress import Progress
 from .sim.boundary import SimOptions, make_env
@@ -36,6 +38,7 @@ def augment(
     render: Sequence[str] = (),
     size: int = 84,
     workers: int = 0,
+    backend: Backend | None = None,
     seed: int = 0,
     sim: SimOptions | None = None,
     progress: bool = True,
@@ -50,16 +53,18 @@ def augment(
             f"{out} exists; choose another --out" + ("" if out.is_dir() else " or pass --overwrite")
         )
     if not out.parent.is_dir():
-        raise FileNotFoundError(f"{out.parent} is not a directory (the folder of --out)")
+        raise UsageError(f"--out {out}: its folder {out.parent} does not exist")
     if se3 < 0 or causal < 0 or size < 1:
-        raise ValueError(f"--se3 and --causal must be >= 0 and --size >= 1, got {se3}, {causal}, {size}")
+        raise UsageError(f"--se3 and --causal must be >= 0 and --size >= 1, got {se3}, {causal}, {size}")
     episodes = read_robomimic(source)
     summary: dict[str, Any] = {"source": os.fspath(source), "source_demos": len(episodes)}
     current = episodes.without_frames()
+    if render:  # before any stage runs: a typo in a camera name should not cost the whole generation
+        _check_cameras(make_env(current, options=sim), list(render))
     if se3:
         bar = Progress("SE3Retarget", progress)
         current, report = SE3Retarget(se3, sim=sim).generate(
-            current, seed=seed, num_workers=workers, progress=bar.update
+            current, seed=seed, num_workers=workers, progress=bar.update, backend=backend
         )
         bar.close()
         summary["se3"] = {
@@ -71,7 +76,9 @@ def augment(
     if causal:
         bar = Progress("CausalResample", progress)
         transform = CausalResample(num_per_episode=causal, sim=sim)
-        cfs, stats = transform.generate(current, seed=seed, num_workers=workers, progress=bar.update)
+        cfs, stats = transform.generate(
+            current, seed=seed, num_workers=workers, progress=bar.update, backend=backend
+        )
         bar.close()
         # A draw that resampled nothing is its source again: not a new demo.
         new = [e for e in cfs if e.provenance.params.get("assignments")]
@@ -112,13 +119,19 @@ def _common_obs(episodes: EpisodeSet) -> EpisodeSet:
     return EpisodeSet(out, episodes.meta, path=episodes.path)
 
 
+def _check_cameras(env, cameras: list[str]) -> None:
+    unknown = [c for c in cameras if c not in env.scene.cameras]
+    if unknown:
+        raise UsageError(
+            f"--render: cameras {unknown} are not in the scene; it has {list(env.scene.cameras)}"
+        )
+
+
 def _render(
     episodes: EpisodeSet, cameras: list[str], size: int, sim: SimOptions | None, progress: bool
 ) -> EpisodeSet:
     env = make_env(episodes, options=sim)
-    unknown = [c for c in cameras if c not in env.scene.cameras]
-    if unknown:
-        raise KeyError(f"--render: cameras {unknown} are not in the scene; it has {list(env.scene.cameras)}")
+    _check_cameras(env, cameras)
     bar = Progress("rendering", progress)
     out = []
     for e in episodes:

@@ -10,6 +10,7 @@ Observations may be lazy (`LazyArray`): camera frames of a file larger than RAM 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -308,3 +309,27 @@ def demo_sort_key(name: str) -> tuple[str, int, str]:
     """Order demo keys numerically: demo_2 before demo_10 (string order puts demo_10 first)."""
     prefix, _, number = name.rpartition("_")
     return (prefix, int(number), "") if number.isdigit() else (name, -1, name)
+
+
+def fingerprint(episodes: EpisodeSet) -> str:
+    """A digest of what the episode stages read: names, states, actions, datagen_info and metadata (not
+    the camera frames, which they never read)."""
+    h = hashlib.sha256()
+    h.update(episodes.meta.to_json().encode())
+    h.update(json.dumps(episodes.meta.env_args, sort_keys=True, default=str).encode())
+    for ep in episodes:
+        h.update(ep.name.encode())
+        for arr in (ep.states, ep.actions):
+            a = np.ascontiguousarray(arr)
+            h.update(str(a.dtype).encode() + str(a.shape).encode())
+            h.update(a.tobytes())
+        dg = ep.datagen
+        if dg is not None:
+            for name in ("eef_pose", "target_pose", "gripper_action"):
+                value = getattr(dg, name)
+                if value is not None:
+                    h.update(name.encode() + np.ascontiguousarray(value).tobytes())
+            for group in (dg.object_poses, dg.subtask_term_signals):
+                for k in sorted(group):
+                    h.update(k.encode() + np.ascontiguousarray(group[k]).tobytes())
+    return h.hexdigest()

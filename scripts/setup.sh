@@ -30,11 +30,11 @@ if [ ! -f "$stamp" ]; then
   echo "setup: installing Python packages into $VENV (the first time takes a few minutes)"
   $PIP install -q --upgrade pip
   $PIP install -q $TORCH_PINS
-  $PIP install -q -e ".[dev]"
+  $PIP install -q -e ".[dev,distributed]"
   # robosuite's asset files (meshes, textures) for scenes of robosuite / MimicGen / LIBERO datasets; its
   # code needs mujoco 3.3.7 and is never imported here (robosuite itself lives in .venv-robosuite).
   $PIP install -q --no-deps robosuite==1.5.2
-  "$VENV/bin/python" -c "import torch, torchvision, kornia, mujoco, pytorch_kinematics, h5py; print('setup: ok, torch', torch.__version__, 'mujoco', mujoco.__version__)"
+  "$VENV/bin/python" -c "import torch, torchvision, kornia, mujoco, pytorch_kinematics, h5py, ray; print('setup: ok, torch', torch.__version__, 'mujoco', mujoco.__version__)"
   rm -f "$VENV"/.rocoda-setup-*
   touch "$stamp"
 fi

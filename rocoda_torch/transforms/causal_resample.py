@@ -19,18 +19,17 @@ import dataclasses
 import os
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
 
+from ..backends import Backend, Serial, backend_for, run_key
 from ..causal.graphs import CausalGraphs, infer_graphs, stateful_entities
 from ..causal.output import counterfactual_episode
 from ..causal.phases import PhaseTable, segment
 from ..causal.resample import Counterfactual, CounterfactualSampler, RejectionStats
 from ..causal.validate import CounterfactualValidator, recorded_penetration
-from ..episodes import Episode, EpisodeSet
+from ..episodes import Episode, EpisodeSet, fingerprint
 from ..sim.boundary import SimOptions, make_env
 from ..sim.env import ControlledEnv
 
@@ -178,39 +177,34 @@ class CausalResample:
         seed: int = 0,
         num_workers: int = 0,
         progress: Callable[[int], None] | None = None,
+        backend: Backend | None = None,
     ) -> tuple[EpisodeSet, RejectionStats]:
-        """`num_per_episode` validated counterfactual episodes per comparable source episode."""
+        """`num_per_episode` validated counterfactual episodes per comparable source episode, run by
+        `backend` (default: a pool of `num_workers` processes, or this process)."""
         if self._bound is None:
             self.prepare(episodes)
         bound = self.bound
         jobs = [
-            (i, j)
+            (seed, i, j)
             for i, name in enumerate(episodes.names)
             if name in bound.phases.comparable
             for j in range(self.num_per_episode)
         ]
+        plain = episodes.without_frames()
+        runner = backend_for(num_workers, backend)
+        pairs = runner.run_jobs(
+            (_init_bound, (self, bound)) if isinstance(runner, Serial) else (_init_worker, (self, plain)),
+            _work,
+            jobs,
+            key=run_key("CausalResample", self.config(), seed, fingerprint(plain)),
+            progress=(lambda _: progress(1)) if progress else None,
+            release=_release_worker,
+        )
         stats = RejectionStats()
         results: list[Episode] = []
-        if num_workers and num_workers > 1:
-            ctx = get_context("spawn")
-            with ProcessPoolExecutor(
-                num_workers,
-                mp_context=ctx,
-                initializer=_init_worker,
-                initargs=(self, episodes.without_frames()),
-            ) as pool:
-                for ep, st in pool.map(_work, [(seed, i, j) for i, j in jobs], chunksize=1):
-                    results.append(ep)
-                    stats.merge(st)
-                    if progress:
-                        progress(1)
-        else:
-            for i, j in jobs:
-                ep, st = bound.draw_episode(seed, i, j)
-                results.append(ep)
-                stats.merge(st)
-                if progress:
-                    progress(1)
+        for ep, st in pairs:
+            results.append(ep)
+            stats.merge(st)
         return EpisodeSet(results, episodes.meta), stats
 
     def __call__(self, episodes: EpisodeSet) -> EpisodeSet:
@@ -346,10 +340,21 @@ class _Bound:
 _worker: _Bound | None = None
 
 
+def _init_bound(transform: CausalResample, bound: _Bound) -> None:
+    """In this process: draw with the transform's own binding (no second simulator)."""
+    global _worker
+    _worker = bound
+
+
 def _init_worker(transform: CausalResample, episodes: EpisodeSet) -> None:
     global _worker
     os.environ.setdefault("MUJOCO_GL", "egl")
     _worker = _Bound(transform, episodes, None)
+
+
+def _release_worker() -> None:
+    global _worker
+    _worker = None
 
 
 def _work(args: tuple[int, int, int]) -> tuple[Episode, RejectionStats]:

@@ -10,15 +10,14 @@ from __future__ import annotations
 import os
 from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
 
+from ..backends import Backend, backend_for, run_key
 from ..causal.phases import PhaseTable, segment
-from ..episodes import EpisodeSet
+from ..episodes import EpisodeSet, fingerprint
 from ..retarget.generate import RetargetConfig, Retargeter, Trial
 from ..retarget.phase_subtasks import add_phase_signals, infer_phase_subtasks
 from ..retarget.sources import load_sources
@@ -100,11 +99,7 @@ class SE3Retarget:
         """A Retargeter over the episodes in this process (its own MuJoCo scene)."""
         kind = self.action_kind or episodes.meta.action_space.kind
         env = make_env(episodes, action_kind=kind, options=self.sim)
-        source_env = (
-            env
-            if kind == episodes.meta.action_space.kind
-            else make_env(episodes, options=self.sim)
-        )
+        source_env = env if kind == episodes.meta.action_space.kind else make_env(episodes, options=self.sim)
         sources = load_sources(episodes, source_env)
         if self.subtasks == "phases" or (self.subtasks is None and not env.subtasks):
             phases = segment(episodes)
@@ -122,36 +117,21 @@ class SE3Retarget:
         seed: int = 0,
         num_workers: int = 0,
         progress: Callable[[int], None] | None = None,
+        backend: Backend | None = None,
     ) -> tuple[EpisodeSet, GenerationReport]:
         """Run trials 0, 1, 2, ... until `num_demos` successes (or attempts); returns the successful demos,
-        in trial order, and the report of every trial run."""
-        trials: list[Trial] = []
-        if num_workers and num_workers > 1:
-            ctx = get_context("spawn")
-            with ProcessPoolExecutor(
-                num_workers,
-                mp_context=ctx,
-                initializer=_init_worker,
-                initargs=(self, episodes.without_frames()),
-            ) as pool:
-                next_trial = 0
-                batch = 4 * num_workers
-                while not self._done(trials) and next_trial < self.max_attempts:
-                    ids = range(next_trial, min(next_trial + batch, self.max_attempts))
-                    next_trial = ids.stop
-                    for t in pool.map(_work, [(seed, i) for i in ids]):
-                        trials.append(t)
-                        if progress and t.success:
-                            progress(1)
-        else:
-            r = self.retargeter(episodes)
-            for i in range(self.max_attempts):
-                if self._done(trials):
-                    break
-                t = r.attempt(seed, i)
-                trials.append(t)
-                if progress and t.success:
-                    progress(1)
+        in trial order, and the report of every trial run. `backend` (`rocoda_torch.backends`: a local
+        pool, Ray) runs the trials; by default a pool of `num_workers` processes, or this process."""
+        plain = episodes.without_frames()
+        trials: list[Trial] = backend_for(num_workers, backend).run_jobs(
+            (_init_worker, (self, plain)),
+            _work,
+            [(seed, i) for i in range(self.max_attempts)],
+            key=run_key("SE3Retarget", self.config(), seed, fingerprint(plain)),
+            stop=self._done,
+            progress=(lambda t: progress(1) if t.success else None) if progress else None,
+            release=_release_worker,
+        )
         trials = self._trim(trials)
         demos = [t.episode for t in trials if t.success]
         for j, ep in enumerate(demos):
@@ -202,6 +182,11 @@ def _init_worker(transform: SE3Retarget, episodes: EpisodeSet) -> None:
     global _worker
     os.environ.setdefault("MUJOCO_GL", "egl")
     _worker = transform.retargeter(episodes)
+
+
+def _release_worker() -> None:
+    global _worker
+    _worker = None
 
 
 def _work(args: tuple[int, int]) -> Trial:
