@@ -2,5 +2,6 @@
 
 from .dataset import AugmentedDemoDataset, compute_stats
 from .layouts import LAYOUTS, make_layout
+from .sampling import RankSampler
 
-__all__ = ["LAYOUTS", "AugmentedDemoDataset", "compute_stats", "make_layout"]
+__all__ = ["LAYOUTS", "AugmentedDemoDataset", "RankSampler", "compute_stats", "make_layout"]
