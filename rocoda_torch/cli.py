@@ -7,6 +7,7 @@ User errors (a malformed dataset) print one line, `rocoda: error: <message>`, an
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
@@ -40,7 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="demos SE3Retarget generates (default 200)",
     )
-    demo.add_argument("--workers", type=int, default=2, metavar="N", help="processes for augmentation")
+    demo.add_argument(
+        "--workers", type=_non_negative_int, default=2, metavar="N", help="processes for augmentation"
+    )
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(handler=_demo)
@@ -67,10 +70,47 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="a folder the source's model files may read assets from (repeatable)",
     )
+    augment.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="run the stages on Ray: a cluster's address (e.g. auto), or none to start a local instance",
+    )
     augment.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
     augment.add_argument("--quiet", action="store_true")
     augment.set_defaults(handler=_augment)
+
+    train = commands.add_parser("train", help="train a policy on augmented data (resumes a killed run)")
+    train.add_argument("config", metavar="CONFIG", help="a JSON or TOML training config")
+    train.add_argument("--out", required=True, metavar="DIR", help="the run folder (checkpoints, logs)")
+    train.add_argument("--device", default=None, help="torch device (default: the config's, else cpu)")
+    train.add_argument("--quiet", action="store_true")
+    train.set_defaults(handler=_train)
+
+    evaluate = commands.add_parser("eval", help="closed-loop rollouts of a trained policy checkpoint")
+    evaluate.add_argument("checkpoint", metavar="CKPT")
+    evaluate.add_argument("--rollouts", type=_positive_int, default=50, metavar="N")
+    evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.add_argument("--variant", default="in_distribution", choices=VARIANT_CHOICES)
+    evaluate.add_argument(
+        "--horizon",
+        type=_positive_int,
+        default=None,
+        metavar="T",
+        help="steps per rollout (default: the task's)",
+    )
+    evaluate.add_argument("--batch", type=_positive_int, default=10, metavar="B", help="rollouts in lockstep")
+    evaluate.add_argument("--out", default=None, metavar="DIR", help="where results go (default: the run)")
+    evaluate.add_argument("--device", default="cpu")
+    evaluate.add_argument("--quiet", action="store_true")
+    evaluate.set_defaults(handler=_eval)
     return parser
+
+
+RAY_MISSING_LINE = "--ray needs Ray: pip install 'rocoda-torch[distributed]' (or pip install ray)"
+VARIANT_CHOICES = ("in_distribution", "ood_texture", "ood_distractors")
 
 
 def _non_negative_int(text: str) -> int:
@@ -93,6 +133,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version and usage errors: return their status instead of exiting
         return int(exc.code or 0) if not isinstance(exc.code, str) else EXIT_USAGE
+    from .errors import UsageError
+    from .eval.errors import CheckpointError, ConfigError
     from .io import DatasetError
     from .sim.model_env import RecordedSceneError
     from .sim.model_file import ModelFileError
@@ -100,7 +142,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         return args.handler(args)
-    except (DatasetError, ModelFileError, RecordedSceneError, NamingError, FileExistsError) as exc:
+    except (
+        DatasetError,
+        ModelFileError,
+        RecordedSceneError,
+        NamingError,
+        FileExistsError,
+        ConfigError,
+        CheckpointError,
+        UsageError,
+    ) as exc:
         print(f"rocoda: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
@@ -111,6 +162,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        print(f"rocoda: error: {exc.strerror if isinstance(exc.strerror, str) else exc}", file=sys.stderr)
+        return 1
 
 
 def _inspect(args: argparse.Namespace) -> int:
@@ -165,6 +221,35 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from .eval.config import load_config
+    from .eval.train import train
+
+    summary = train(load_config(args.config), args.out, progress=not args.quiet, device=args.device)
+    print(json.dumps(summary, indent=2))
+    print(f"RESULT train_steps_per_s={summary['train_steps_per_s']:.3f}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from .eval.evaluate import evaluate
+
+    summary = evaluate(
+        args.checkpoint,
+        rollouts=args.rollouts,
+        seed=args.seed,
+        variant=args.variant,
+        out_dir=args.out,
+        batch=args.batch,
+        horizon=args.horizon,
+        device=args.device,
+        progress=not args.quiet,
+    )
+    print(json.dumps(summary, indent=2))
+    print(f"RESULT success_rate={summary['success_rate']:.4f}")
+    return 0
+
+
 def _user_error(message: str) -> int:
     print(f"rocoda: error: {message}", file=sys.stderr)
     return EXIT_USAGE
@@ -175,6 +260,13 @@ def _augment(args: argparse.Namespace) -> int:
     from .sim.boundary import SimOptions
 
     cameras = [c for c in args.render.split(",") if c]
+    backend = None
+    if args.ray is not None:
+        from .backends import RayBackend, ray_available
+
+        if not ray_available():
+            return _user_error(RAY_MISSING_LINE)
+        backend = RayBackend(address=None if args.ray == "local" else args.ray)
     summary = augment(
         args.source,
         args.out,
@@ -183,6 +275,7 @@ def _augment(args: argparse.Namespace) -> int:
         render=cameras,
         size=args.size,
         workers=args.workers,
+        backend=backend,
         seed=args.seed,
         sim=SimOptions(asset_roots=tuple(args.asset_root)),
         progress=not args.quiet,

@@ -93,14 +93,19 @@ class CausalGraphs:
         must be given and must put the arm in a group; entities not named are independent."""
         entities, arms = tuple(entities), tuple(arms)
         index = {e: i for i, e in enumerate(entities)}
-        unknown_arms = sorted(set(spec) - set(arms))
+        if not isinstance(spec, Mapping):
+            raise TypeError(f"causal spec must be a mapping arm -> phases, got {type(spec).__name__}")
+        unknown_arms = sorted(set(spec) - set(arms), key=repr)
         if unknown_arms:
             raise ValueError(f"causal spec names unknown arms {unknown_arms}; arms are {list(arms)}")
         adjacency = {}
         for arm in arms:
             if arm not in spec:
                 raise ValueError(f"causal spec has no phases for arm {arm!r}")
-            per_phase = _phase_groups(spec[arm], arm, phase_counts[arm])
+            per_phase = [
+                _groups(groups, arm, k)
+                for k, groups in enumerate(_phase_groups(spec[arm], arm, phase_counts[arm]))
+            ]
             A = np.zeros((phase_counts[arm], len(entities), len(entities)), dtype=bool)
             for k, groups in enumerate(per_phase):
                 named = {e for g in groups for e in g}
@@ -119,9 +124,30 @@ class CausalGraphs:
         return cls(entities, arms, adjacency, origin="declared")
 
 
+def _is_list(value) -> bool:
+    return isinstance(value, Sequence) and not isinstance(value, (str, bytes))
+
+
+def _groups(value, arm: str, k: int) -> list[list[str]]:
+    """One phase's groups, each a list of entity names (checked here, not deep inside later)."""
+    if not _is_list(value) or not all(_is_list(g) and all(isinstance(e, str) for e in g) for g in value):
+        raise TypeError(
+            f"causal spec, {arm} phase {k}: expected a list of groups, each a list of entity names, "
+            f"got {value!r}"
+        )
+    return [list(g) for g in value]
+
+
 def _phase_groups(value, arm: str, count: int) -> list[Sequence[Sequence[str]]]:
+    if not (isinstance(value, Mapping) or _is_list(value)):
+        raise TypeError(
+            f"causal spec, {arm}: expected a list of phases (or a mapping phase -> groups), got {value!r}"
+        )
     if isinstance(value, Mapping):
-        bad = sorted(k for k in value if not (isinstance(k, int) and 0 <= k < count))
+        bad = sorted(
+            (k for k in value if not (isinstance(k, int) and not isinstance(k, bool) and 0 <= k < count)),
+            key=repr,
+        )
         if bad:
             raise ValueError(f"causal spec, {arm}: unknown phases {bad}; the data has phases 0..{count - 1}")
         missing = [k for k in range(count) if k not in value]

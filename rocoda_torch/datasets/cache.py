@@ -4,53 +4,37 @@ frames), so a second construction reuses it, a changed configuration builds anew
 resumes after its last completed stage. Every file is written under a temporary name and renamed when
 complete, and the manifest is written last: a folder without one is never taken as a finished cache.
 Each stage's marker holds its file's size and SHA-256: a stage file damaged afterwards (a partial copy, a
-full disk, an edit) is found on load, reported with a warning and rebuilt from the stage before it."""
+full disk, an edit) is found on load, reported with a warning and rebuilt from the stage before it.
+
+Concurrent builders of one key (two training scripts, DDP ranks, a user's second terminal) do the work
+once: a build holds an exclusive `flock` on the folder's `.build.lock`; the others wait for it and then
+load what it wrote. The kernel drops the lock of a process that dies, however it dies, so a killed
+builder never leaves a stale lock behind (the lock file itself may remain; it holds no state)."""
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import hashlib
 import json
 import os
+import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ..episodes import EpisodeSet
 from ..io.robomimic import read_robomimic, write_robomimic
 from ..io.validate import DatasetError
+from ..paths import default_cache_root
 
 FORMAT_VERSION = 1
 
 
 def default_root() -> Path:
-    return Path(os.environ.get("ROCODA_CACHE", Path.home() / ".cache" / "rocoda_torch"))
-
-
-def fingerprint(episodes: EpisodeSet) -> str:
-    """A digest of what the episode stages read: names, states, actions, datagen_info and metadata (not
-    the camera frames, which they never read)."""
-    h = hashlib.sha256()
-    h.update(episodes.meta.to_json().encode())
-    h.update(json.dumps(episodes.meta.env_args, sort_keys=True, default=str).encode())
-    for ep in episodes:
-        h.update(ep.name.encode())
-        for arr in (ep.states, ep.actions):
-            a = np.ascontiguousarray(arr)
-            h.update(str(a.dtype).encode() + str(a.shape).encode())
-            h.update(a.tobytes())
-        dg = ep.datagen
-        if dg is not None:
-            for name in ("eef_pose", "target_pose", "gripper_action"):
-                value = getattr(dg, name)
-                if value is not None:
-                    h.update(name.encode() + np.ascontiguousarray(value).tobytes())
-            for group in (dg.object_poses, dg.subtask_term_signals):
-                for k in sorted(group):
-                    h.update(k.encode() + np.ascontiguousarray(group[k]).tobytes())
-    return h.hexdigest()
+    return default_cache_root()
 
 
 def cache_key(source_fingerprint: str, configs: list[dict[str, Any]], seed: int) -> str:
@@ -73,6 +57,37 @@ class EpisodeCache:
 
     def _marker(self, i: int) -> Path:
         return self.dir / f"stage_{i}.json"
+
+    @property
+    def lock_path(self) -> Path:
+        return self.dir / ".build.lock"
+
+    @contextlib.contextmanager
+    def build_lock(self, announce: bool = True):
+        """Hold the key's build lock; yields the seconds spent waiting for another builder."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        waited = 0.0
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+                if announce:
+                    print(
+                        f"rocoda: waiting for {holder} to finish building the same cache ({self.dir})",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                start = time.perf_counter()
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                waited = time.perf_counter() - start
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"process {os.getpid()}".encode(), 0)
+            yield waited
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
 
     @property
     def manifest(self) -> Path:
@@ -118,20 +133,54 @@ class EpisodeCache:
         return {k: v for k, v in json.loads(self._marker(i).read_text()).items() if k != "file"}
 
     def save_stage(self, i: int, episodes: EpisodeSet, report: dict[str, Any]) -> EpisodeSet:
-        self.dir.mkdir(parents=True, exist_ok=True)
-        path = self.stage_file(i)
-        write_robomimic(episodes, path)
-        report = {**report, "file": {"bytes": path.stat().st_size, "sha256": _sha256(path)}}
-        _atomic_write(self._marker(i), json.dumps(report, default=str, indent=1))
+        with self._writing(f"stage {i}"):
+            self.dir.mkdir(parents=True, exist_ok=True)
+            path = self.stage_file(i)
+            write_robomimic(episodes, path)
+            report = {**report, "file": {"bytes": path.stat().st_size, "sha256": _sha256(path)}}
+            _atomic_write(self._marker(i), json.dumps(report, default=str, indent=1))
         return read_robomimic(path)
 
     def finish(self, summary: dict[str, Any]) -> None:
-        self.dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write(self.manifest, json.dumps(summary, default=str, indent=1))
+        with self._writing("the manifest"):
+            self.dir.mkdir(parents=True, exist_ok=True)
+            _atomic_write(self.manifest, json.dumps(summary, default=str, indent=1))
+
+    @contextlib.contextmanager
+    def _writing(self, what: str):
+        """Turn a full disk into one clear error; what was written so far stays a resumable build."""
+        try:
+            yield
+        except OSError as exc:
+            if not _no_space(exc):
+                raise
+            raise CacheWriteError(
+                errno.ENOSPC,
+                f"cache {self.dir}: no space left on the device while writing {what} "
+                f"({_free_bytes(self.dir.parent) / 1e6:.1f} MB free); free some space or set cache_dir "
+                "(or ROCODA_CACHE) to a folder on another disk, and run again to resume",
+            ) from None
 
     @property
     def complete(self) -> bool:
         return self.manifest.exists()
+
+
+class CacheWriteError(OSError):
+    """The cache could not be written (a full disk); the message says where and what to do."""
+
+
+def _no_space(exc: OSError) -> bool:
+    # h5py reports HDF5's write failures as OSError with the C errno in its message only.
+    return exc.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left on device" in str(exc)
+
+
+def _free_bytes(folder: Path) -> int:
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return 0
+    return st.f_bavail * st.f_frsize
 
 
 def _sha256(path: Path) -> str:
@@ -144,5 +193,10 @@ def _sha256(path: Path) -> str:
 
 def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise

@@ -12,6 +12,7 @@ worker order or sampler; `set_epoch(e)` works like `DistributedSampler.set_epoch
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -21,8 +22,9 @@ import torch
 from torch.utils.data import Dataset
 from torchvision import tv_tensors
 
+from ..backends import Backend
 from ..causal.output import SEGMENT_KEY
-from ..episodes import EpisodeSet
+from ..episodes import EpisodeSet, fingerprint
 from ..io.h5cache import open_readonly
 from ..io.robomimic import read_robomimic
 from ..progress import Progress
@@ -30,7 +32,7 @@ from ..sim.boundary import SimOptions, make_env
 from ..sim.env import ControlledEnv
 from ..sim.tasks import is_builtin
 from ..transforms.compose import Compose
-from .cache import EpisodeCache, cache_key, fingerprint
+from .cache import EpisodeCache, cache_key
 from .layouts import make_layout
 from .windows import WindowIndex
 
@@ -54,6 +56,7 @@ class AugmentedDemoDataset(Dataset):
         seed: int = 0,
         cache_dir: str | os.PathLike | None = None,
         num_build_workers: int = 0,
+        build_backend: Backend | None = None,
         frame_cache: bool = False,
         frames: str = "auto",
         recorded_frames_flipped: bool | None = None,
@@ -78,7 +81,9 @@ class AugmentedDemoDataset(Dataset):
         self._table_cache: _Table | None = None
         self._frames: np.ndarray | None = None  # this process's render buffer
         self.seed = int(seed)
-        self.epoch = 0
+        # In shared memory, so that `set_epoch` in the main process reaches persistent DataLoader workers
+        # (each holds its own copy of the Dataset, made when it started).
+        self._epoch = torch.zeros(1, dtype=torch.int64).share_memory_()
         if isinstance(source, EpisodeSet):
             source_set, where = source, "the source episodes"
         else:
@@ -98,7 +103,9 @@ class AugmentedDemoDataset(Dataset):
             self._check_cameras()
         if obs_keys is not None:
             self._check_obs_keys(source_set, tuple(obs_keys), where)
-        self.episodes, self.build_report = self._build(source_set, cache_dir, num_build_workers, progress)
+        self.episodes, self.build_report = self._build(
+            source_set, cache_dir, num_build_workers, progress, build_backend
+        )
         built = self.episodes.meta
         if (built.env_args, built.action_space.kind) != (self.meta.env_args, self.meta.action_space.kind):
             self._env = None  # a stage changed what the scene is built from (SE3Retarget's action_kind)
@@ -144,32 +151,43 @@ class AugmentedDemoDataset(Dataset):
 
     # ---- construction --------------------------------------------------------------------------------
     def _build(
-        self, source: EpisodeSet, cache_dir, num_workers: int, progress: bool
+        self, source: EpisodeSet, cache_dir, num_workers: int, progress: bool, backend: Backend | None = None
     ) -> tuple[EpisodeSet, list[dict[str, Any]]]:
         stages = self.transforms.of_stage("episode")
         key = cache_key(fingerprint(source), [t.config() for t in stages], self.seed)
         cache = EpisodeCache(cache_dir, key)
         self.cache = cache
+        self.build_log: dict[str, Any] = {"built_stages": [], "waited_s": 0.0}
         if not stages:
             return source, []
-        current, reports = source, []
-        for i, t in enumerate(stages):
-            cached = cache.load_stage(i)
-            if cached is not None:
-                current = cached
-                reports.append(cache.stage_report(i))
-                continue
-            bar = Progress(f"{type(t).__name__} (stage {i + 1}/{len(stages)})", progress)
-            out, report = t.generate(current, seed=self.seed, num_workers=num_workers, progress=bar.update)
-            bar.close()
-            if getattr(t, "keeps_sources", False):
-                out = EpisodeSet([*current, *out], current.meta)
-            out = out.without_frames()  # the cache keeps states: frames are rendered per item
-            summary = {"transform": type(t).__name__, "episodes": len(out), "report": _report_dict(report)}
-            current = cache.save_stage(i, out, summary)
-            reports.append(summary)
-        cache.finish({"key": key, "stages": reports, "episodes": len(current)})
+        with contextlib.ExitStack() as stack:
+            if not cache.complete:  # a finished cache is read without the lock: its files never change
+                self.build_log["waited_s"] = stack.enter_context(cache.build_lock(announce=progress))
+            current, reports = source, []
+            for i, t in enumerate(stages):
+                cached = cache.load_stage(i)
+                if cached is not None:
+                    current = cached
+                    reports.append(cache.stage_report(i))
+                    continue
+                bar = Progress(f"{type(t).__name__} (stage {i + 1}/{len(stages)})", progress)
+                current, summary = self._run_stage(cache, i, t, current, num_workers, bar, backend)
+                bar.close()
+                reports.append(summary)
+                self.build_log["built_stages"].append(i)
+            if not cache.complete:
+                cache.finish({"key": key, "stages": reports, "episodes": len(current)})
         return current, reports
+
+    def _run_stage(self, cache: EpisodeCache, i: int, t, current: EpisodeSet, num_workers: int, bar, backend):
+        out, report = t.generate(
+            current, seed=self.seed, num_workers=num_workers, progress=bar.update, backend=backend
+        )
+        if getattr(t, "keeps_sources", False):
+            out = EpisodeSet([*current, *out], current.meta)
+        out = out.without_frames()  # the cache keeps states: frames are rendered per item
+        summary = {"transform": type(t).__name__, "episodes": len(out), "report": _report_dict(report)}
+        return cache.save_stage(i, out, summary), summary
 
     def _build_frame_cache(self, cache_dir, progress: bool):
         """Render every frame of every episode for the chosen cameras once, into an HDF5 file next to the
@@ -296,8 +314,14 @@ class AugmentedDemoDataset(Dataset):
         return state
 
     # ---- items ---------------------------------------------------------------------------------------
+    @property
+    def epoch(self) -> int:
+        return int(self._epoch[0])
+
     def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+        """Draw epoch `epoch`'s augmentations from now on, here and in every DataLoader worker of this
+        Dataset, persistent ones included. Call it before iterating the epoch's loader."""
+        self._epoch[0] = int(epoch)
 
     def __len__(self) -> int:
         return len(self.index)

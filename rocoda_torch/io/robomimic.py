@@ -18,6 +18,7 @@ and refuses to write over any file the episodes were read from.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import re
@@ -262,6 +263,7 @@ def write_robomimic(
     for episode in episodes:
         _check_lengths(episode)
     directory, base = os.path.split(target)
+    _check_free_space(episodes, directory, target)
     partial = os.path.join(directory, f".{base}.partial-{os.getpid()}-{secrets.token_hex(6)}")
     try:
         with h5py.File(partial, "w-") as f:
@@ -273,6 +275,32 @@ def write_robomimic(
         with contextlib.suppress(FileNotFoundError):
             os.remove(partial)
         raise
+
+
+# Per-file overhead of HDF5 metadata and the JSON attributes, beyond the arrays' bytes.
+FILE_OVERHEAD_BYTES = 1 << 20
+
+
+def _check_free_space(episodes: EpisodeSet, directory: str, target: str) -> None:
+    """Refuse a write the disk cannot hold. HDF5 crashes the process (a segfault while closing the file)
+    when the disk fills in the middle of a write, so the only clean failure is one before it starts. The
+    arrays' uncompressed size bounds what the file takes."""
+    need = FILE_OVERHEAD_BYTES
+    for episode in episodes:
+        for value in flatten_episode(episode).values():
+            shape, dtype = getattr(value, "shape", ()), getattr(value, "dtype", np.dtype(np.float64))
+            need += int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    try:
+        st = os.statvfs(directory or ".")
+    except OSError:
+        return
+    free = st.f_bavail * st.f_frsize
+    if free < need:
+        raise OSError(
+            errno.ENOSPC,
+            f"not enough free space to write {target}: about {need / 1e6:.1f} MB needed, {free / 1e6:.1f} MB "
+            "free (No space left on device)",
+        )
 
 
 def source_paths(episodes: EpisodeSet) -> set[str]:

@@ -49,10 +49,15 @@ def symmetric_transform(
     if symmetry == CUBE:
         candidates = CUBE_ROTATIONS
     else:
-        yaw = math.atan2(rel[1, 0], rel[0, 0])
-        turn = yaw if symmetry == 0 else (2 * math.pi / symmetry) * round(yaw / (2 * math.pi / symmetry))
-        c, s = math.cos(turn), math.sin(turn)
-        candidates = np.array([[[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]])
+        # The turn about z that leaves the least residual rotation maximises trace(Rz(a)^T rel), which is
+        # cos(a - best) times a constant: `best` in closed form (any angle), else the nearest n-fold turn.
+        R = rel[:3, :3]
+        best = math.atan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
+        step = 2 * math.pi / symmetry if symmetry else 0.0
+        turns = [best] if symmetry == 0 else [step * k for k in range(symmetry)]
+        candidates = np.array(
+            [[[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0, 0, 1.0]] for a in turns]
+        )
     # Residual rotation left after each candidate: the smallest angle wins (largest trace).
     traces = np.einsum("kij,ij->k", candidates, rel[:3, :3])
     best = candidates[int(np.argmax(traces))]

@@ -1,0 +1,137 @@
+"""Faults a user meets: two builders of one dataset at once, a build killed with SIGKILL at random points,
+a full disk. Each build runs in its own real process."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from rocoda_torch.io.robomimic import write_robomimic
+from rocoda_torch.sim.record import collect_expert_demos
+
+BUILD = textwrap.dedent(
+    """
+    import json, sys
+    from rocoda_torch.datasets import AugmentedDemoDataset
+    from rocoda_torch.transforms import CausalResample, SE3Retarget
+    source, cache = sys.argv[1], sys.argv[2]
+    ds = AugmentedDemoDataset(source, [SE3Retarget(3), CausalResample(num_per_episode=1)], cameras=[],
+                              cache_dir=cache, progress=False)
+    print(json.dumps({**ds.build_log, "episodes": len(ds.episodes), "dir": str(ds.cache.dir)}), flush=True)
+    """
+)
+
+
+def build_command(source: Path, cache: Path) -> list[str]:
+    return [sys.executable, "-c", BUILD, str(source), str(cache)]
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory) -> Path:
+    demos, _ = collect_expert_demos("pick_place", 2, seed=0, cameras=())
+    path = tmp_path_factory.mktemp("faults") / "source.hdf5"
+    write_robomimic(demos, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(source, tmp_path_factory):
+    """An uninterrupted build: its final stage's arrays and how long it took."""
+    cache = tmp_path_factory.mktemp("reference")
+    start = time.perf_counter()
+    out = subprocess.run(build_command(source, cache), capture_output=True, text=True, check=True)
+    seconds = time.perf_counter() - start
+    log = json.loads(out.stdout)
+    return final_arrays(Path(log["dir"])), seconds, log
+
+
+def final_arrays(folder: Path) -> dict[str, np.ndarray]:
+    with h5py.File(folder / "stage_1.hdf5", "r") as f:
+        return {f"{d}/{k}": f[f"data/{d}/{k}"][()] for d in f["data"] for k in ("states", "actions")}
+
+
+def test_two_concurrent_builders_do_the_work_once_and_agree(source, reference, tmp_path):
+    procs = [
+        subprocess.Popen(
+            build_command(source, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(2)
+    ]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    logs = [json.loads(o[0]) for o in outs]
+    assert sorted(len(log["built_stages"]) for log in logs) == [0, 2]  # one built both stages, one loaded
+    assert logs[0]["episodes"] == logs[1]["episodes"] == reference[2]["episodes"]
+    waiter = next(log for log in logs if not log["built_stages"])
+    assert waiter["waited_s"] > 0
+    got = final_arrays(Path(logs[0]["dir"]))
+    assert got.keys() == reference[0].keys() and all(np.array_equal(got[k], reference[0][k]) for k in got)
+
+
+def test_a_build_killed_at_random_points_resumes_to_the_same_cache(source, reference, tmp_path):
+    want, seconds, _ = reference
+    rng = np.random.default_rng(0)
+    cache = tmp_path / "cache"
+    killed_before_end = 0
+    for delay in sorted(rng.uniform(0.3, 1.0, size=4) * seconds):
+        proc = subprocess.Popen(
+            build_command(source, cache), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        time.sleep(delay)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            killed_before_end += 1
+        proc.wait()
+        folders = [p for p in cache.glob("*") if p.is_dir()]
+        for folder in folders:  # never a finished-looking cache without its stages
+            if (folder / "manifest.json").exists():
+                assert (folder / "stage_0.json").exists() and (folder / "stage_1.json").exists()
+    assert killed_before_end >= 2
+    out = subprocess.run(build_command(source, cache), capture_output=True, text=True, check=True)
+    got = final_arrays(Path(json.loads(out.stdout)["dir"]))
+    assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in got)
+
+
+def _user_namespaces() -> bool:
+    if shutil.which("unshare") is None:
+        return False
+    probe = subprocess.run(["unshare", "-rm", "true"], capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.skipif(not _user_namespaces(), reason="needs unshare -rm to mount a small tmpfs without root")
+def test_a_full_disk_fails_with_one_clear_message_and_no_complete_looking_cache(source, tmp_path):
+    mount = tmp_path / "small"
+    mount.mkdir()
+    report = tmp_path / "after.json"
+    # In a private mount namespace: a 200 kB tmpfs as the cache; after the build, list what it left there.
+    listing = (
+        "import json, os, sys; "
+        "files = [os.path.join(r, f) for r, _, fs in os.walk(sys.argv[2]) for f in fs]; "
+        "json.dump({'status': int(sys.argv[1]), 'files': files}, open(sys.argv[3], 'w'))"
+    )
+    script = (
+        f"mount -t tmpfs -o size=200k tmpfs {shlex.quote(str(mount))} && "
+        f"{shlex.join(build_command(source, mount))}; status=$?; "
+        f"{shlex.join([sys.executable, '-c', listing])} $status "
+        f"{shlex.quote(str(mount))} {shlex.quote(str(report))}"
+    )
+    out = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=600)
+    after = json.loads(report.read_text())
+    assert after["status"] != 0
+    last = out.stderr.strip().splitlines()[-1]
+    assert "no space left on the device while writing stage 0" in last and str(mount) in last
+    assert not any(f.endswith("manifest.json") for f in after["files"])
+    assert not any(".partial" in f for f in after["files"])  # no half-written file left behind
+    assert not any(f.endswith(".hdf5") for f in after["files"])
