@@ -42,7 +42,7 @@ def main() -> None:
     args = parser.parse_args()
     import ray
 
-    attempts = args.attempts or (12 if args.quick else 60)
+    attempts = args.attempts or (12 if args.quick else 200)
     demos, _ = collect_expert_demos("stack_three", 10, seed=0, cameras=())
     transform = SE3Retarget(attempts, mode="attempts")
     rows, results, reference = [], {}, None
@@ -70,7 +70,9 @@ def main() -> None:
         speeds[("ray", workers)] = attempts / ray_s
         rows.append(["Ray (local instance)", workers, f"{attempts / ray_s:.2f}", f"{1000 * per_shard:.1f}"])
     body = (
-        f"stack_three, {attempts} SE3Retarget attempts from 10 expert demos, no rendering; shards of "
+        f"stack_three, {attempts} SE3Retarget attempts from 10 expert demos, no rendering, each engine "
+        "started afresh (its start-up, a few seconds a worker to import torch and build the scene, is in "
+        "the time); shards of "
         f"{args.shard_size} trials. The outputs of every row are checked equal to this process's.\n\n"
         + table(["engine", "workers", "trials/s", "Ray overhead per shard (ms, empty jobs)"], rows)
     )
