@@ -1,0 +1,495 @@
+"""The paper's tables at CPU scale: train ACT on each row's augmented data, score it by closed-loop
+rollouts, and keep one record per (table, row, seed) in a results store.
+
+    python benchmarks/paper_tables.py --table main              # runs what the store lacks, then reports
+    python benchmarks/paper_tables.py --table generalization --seeds 0
+    python benchmarks/paper_tables.py --report                  # tables and plots from the store only
+    python benchmarks/paper_tables.py --quick                   # one row, one seed, a few hundred steps
+
+A rerun skips the records the store already has (for the same profile: steps, sizes, rollouts); an
+interrupted run resumes its training from the last checkpoint of its run folder (`--work`). Records are
+appended to `benchmarks/results/paper_tables.jsonl` as each (row, seed) finishes; commit it as it grows.
+`--device cuda` runs the same set on a GPU.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import copy
+import datetime
+import hashlib
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from _plot import bar_chart
+from _report import machine, report, table
+
+from rocoda_torch.eval.config import TrainConfig
+from rocoda_torch.eval.evaluate import evaluate
+from rocoda_torch.eval.train import train
+
+ROOT = Path(__file__).resolve().parent.parent
+STORE = ROOT / "benchmarks" / "results" / "paper_tables.jsonl"
+
+# The CPU-scale profile every row uses (chosen by measurement: docs/results.md); --steps, --rollouts and
+# --image-size override it and change the profile digest, so records of different profiles never mix.
+PROFILE = {
+    "image_size": 64,
+    "policy": {"name": "act", "chunk": 20, "d_model": 128, "ff_dim": 512, "enc_layers": 2, "dec_layers": 1},
+    "steps": 3000,  # ~230 ms a step here with two 64 px cameras and a rendering DataLoader worker
+    "batch_size": 32,
+    "lr": 3e-4,
+    "rollouts": 50,
+    "num_demos": 10,
+    "generated": 200,
+}
+
+SE3 = {"name": "SE3Retarget"}
+CAUSAL = [{"name": "CausalResample", "num_per_episode": 1}, {"name": "CausalResample", "mode": "online"}]
+CROP = {"name": "ResizeCrop"}
+JITTER = {"name": "ColorJitter", "for_task": True}
+NOISE = {"name": "ProprioNoise", "std": 0.01}
+PERMUTE = {"name": "ChannelPermutation"}
+BLUR = {"name": "GaussianBlur"}
+CODA = {"name": "CausalResample", "mode": "online", "validate": False, "coherent": False}
+
+
+def se3(n: int | None = None) -> dict:
+    return {**SE3, "num_demos": n or PROFILE["generated"]}
+
+
+# table -> (task, cameras, task_config, eval variants, {row: pipeline})
+TABLES: dict[str, dict] = {
+    "main": {
+        "task": "stack_three",
+        "cameras": ["agentview", "robot0_eye_in_hand"],
+        "variants": ["in_distribution"],
+        "rows": {
+            "vanilla": [],
+            "mimicgen": [se3(), CROP],
+            "rocoda_wo_visual_causal": [se3(), NOISE],
+            "rocoda_wo_visual": [se3(), *CAUSAL, NOISE],
+            "rocoda_full": [se3(), *CAUSAL, CROP, JITTER, NOISE],  # jitter is off: colour is causal here
+        },
+    },
+    "generalization": {
+        "task": "pick_place",
+        "cameras": ["agentview", "robot0_eye_in_hand"],
+        "variants": ["in_distribution", "ood_texture", "ood_distractors"],
+        "rows": {
+            "vanilla": [],
+            "resize_crop": [CROP],
+            "channel_permutation": [PERMUTE],
+            "gaussian_blur": [BLUR],
+            "proprio_noise": [NOISE],
+            "colour_jitter": [JITTER],
+            "coda": [CODA],
+            "mimicgen": [se3()],
+            "rocoda_wo_visual": [se3(), *CAUSAL],
+            "rocoda": [se3(), *CAUSAL, CROP, JITTER],
+        },
+    },
+    "transport": {
+        "task": "transport",
+        "cameras": ["agentview"],
+        "multi_view": ["agentview", "robot0_eye_in_hand", "robot1_eye_in_hand"],
+        "variants": ["in_distribution"],
+        "rows": {
+            "none": [se3()],
+            "channel_permutation": [se3(), PERMUTE],
+            "colour_jitter": [se3(), JITTER],
+            "proprio_noise": [se3(), NOISE],
+            "resize_crop": [se3(), CROP],
+            "counterfactual": [se3(), *CAUSAL],
+        },
+    },
+    "scaling": {
+        "task": "stack_three",
+        "cameras": ["agentview", "robot0_eye_in_hand"],
+        "variants": ["in_distribution"],
+        "rows": {
+            f"{n}_{'causal' if c else 'plain'}": [se3(n), *(CAUSAL if c else [])]
+            for n in (10, 50, 100, 200, 1000)
+            for c in (True, False)
+        },
+    },
+    "regrasp": {
+        "task": "stack_three",
+        "cameras": ["agentview", "robot0_eye_in_hand"],
+        "variants": ["in_distribution"],
+        "rows": {
+            "gripper_factorised": [se3(), *CAUSAL],
+            "gripper_not_factorised": [
+                se3(),
+                {**CAUSAL[0], "gripper": False},
+                {**CAUSAL[1], "gripper": False},
+            ],
+        },
+    },
+}
+# Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half
+# of 50 in-distribution rollouts (the issue's bar; lerobot's ACT: 18 of 30 on the same kind of data).
+TABLES["sanity"] = {
+    "task": "pick_place",
+    "cameras": [],
+    "variants": ["in_distribution"],
+    "profile": {"steps": 6000},
+    "rows": {"act_lowdim_se3_200": [se3()]},
+}
+# The transport table has a single-view and a multi-view column: every row twice.
+TABLES["transport"]["rows"] = {
+    f"{row}_{view}": pipeline
+    for row, pipeline in TABLES["transport"]["rows"].items()
+    for view in ("single", "multi")
+}
+
+# The paper's numbers (success %, 3 seeds), for the report.
+PAPER = {
+    "main": {
+        "vanilla": 0.33,
+        "mimicgen": 57.0,
+        "rocoda_wo_visual_causal": 58.7,
+        "rocoda_wo_visual": 69.3,
+        "rocoda_full": 71.3,
+    },
+    "generalization": {
+        "vanilla": (76.3, 64.0, 22.3),
+        "resize_crop": (46.7, 53.0, 81.7),
+        "channel_permutation": (3.0, 7.7, 2.3),
+        "gaussian_blur": (4.7, 4.3, 11.3),
+        "proprio_noise": (2.7, 3.3, 18.3),
+        "colour_jitter": (96.0, 83.7, 81.3),
+        "coda": (10.7, 6.3, 7.3),
+        "mimicgen": (99.0, 99.0, 99.0),
+        "rocoda_wo_visual": (100.0, 100.0, 99.3),
+        "rocoda": (100.0, 100.0, 99.3),
+    },
+    "transport": {
+        "none": (39, 79),
+        "resize_crop": (71, 90),
+        "counterfactual": (71, 94),
+    },
+    "scaling": {
+        "10_causal": 0,
+        "10_plain": 0,
+        "50_causal": 0,
+        "50_plain": 0,
+        "100_causal": 0,
+        "100_plain": 1,
+        "200_causal": 30,
+        "200_plain": 10,
+        "1000_causal": 70,
+        "1000_plain": 63,
+    },
+}
+
+
+def profile_of(args) -> dict:
+    p = copy.deepcopy(PROFILE)
+    if args.steps:
+        p["steps"] = args.steps
+    if args.rollouts:
+        p["rollouts"] = args.rollouts
+    if args.image_size:
+        p["image_size"] = args.image_size
+    return p
+
+
+def table_profile(name: str, profile: dict, args) -> dict:
+    """The profile of one table: the shared one with the table's own settings (unless given on the
+    command line)."""
+    p = copy.deepcopy(profile)
+    for k, v in TABLES[name].get("profile", {}).items():
+        if getattr(args, k, None) is None:
+            p[k] = v
+    return p
+
+
+def digest(data) -> str:
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def row_config(table_name: str, row: str, seed: int, profile: dict, cache_dir: str | None) -> TrainConfig:
+    spec = TABLES[table_name]
+    cameras = spec["cameras"]
+    if table_name == "transport" and row.endswith("_multi"):
+        cameras = spec["multi_view"]
+    pipeline = copy.deepcopy(spec["rows"][row])
+    return TrainConfig.from_dict(
+        {
+            "source": {"task": spec["task"], "num_demos": profile["num_demos"], "seed": 0},
+            "pipeline": pipeline,
+            "cameras": list(cameras),
+            "image_size": profile["image_size"],
+            "policy": dict(profile["policy"]),
+            "steps": profile["steps"],
+            "batch_size": profile["batch_size"],
+            "lr": profile["lr"],
+            "num_workers": 1,
+            "num_build_workers": 2,
+            "checkpoint_every": max(100, profile["steps"] // 6),
+            "seed": seed,
+            "cache_dir": cache_dir,
+        },
+        where=f"{table_name}/{row}",
+    )
+
+
+def read_store(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    records = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                print(f"warning: {path}:{n} is not a JSON record (skipped)", file=sys.stderr)
+    return records
+
+
+def append_record(path: Path, record: dict) -> None:
+    """One line, written with a single write and fsynced: a killed run leaves whole lines only."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    line = (json.dumps(record, sort_keys=True) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
+    cfg = row_config(table_name, row, seed, profile, args.cache_dir)
+    key = digest({"profile": profile, "config": cfg.to_dict() | {"cache_dir": None}})
+    run_dir = Path(args.work) / table_name / row / f"seed{seed}-{key}"
+    started = time.perf_counter()
+    summary = train(cfg, run_dir, progress=not args.quiet, device=args.device)
+    train_min = (time.perf_counter() - started) / 60
+    evals = {}
+    eval_started = time.perf_counter()
+    for variant in TABLES[table_name]["variants"]:
+        evals[variant] = evaluate(
+            summary["checkpoint"],
+            rollouts=profile["rollouts"],
+            seed=1000 + seed,
+            variant=variant,
+            device=args.device,
+            progress=not args.quiet,
+        )
+    record = {
+        "table": table_name,
+        "row": row,
+        "seed": seed,
+        "profile": profile,
+        "profile_digest": digest(profile),
+        "config_digest": key,
+        "run_dir": str(run_dir),
+        "train": {k: summary[k] for k in ("steps", "train_steps_per_s", "final_loss", "parameters", "data")},
+        "eval": {
+            v: {
+                k: e[k]
+                for k in (
+                    "success_rate",
+                    "signal_rates",
+                    "regrasp_rate",
+                    "rollouts",
+                    "rollout_steps_per_s",
+                    "mean_steps",
+                )
+            }
+            for v, e in evals.items()
+        },
+        "minutes": {"train": train_min, "eval": (time.perf_counter() - eval_started) / 60},
+        "device": args.device,
+        "machine": machine(),
+        "date": datetime.date.today().isoformat(),
+    }
+    append_record(store, record)
+    return record
+
+
+def mean_std(values: list[float]) -> str:
+    if not values:
+        return "-"
+    pct = [100 * v for v in values]
+    text = f"{np.mean(pct):.1f}"
+    return text + (f" ± {np.std(pct):.1f}" if len(pct) > 1 else "") + f" (n={len(pct)})"
+
+
+def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str, dict]:
+    """Markdown of every table that has records, and the chart groups."""
+    parts, charts = [], {}
+    for name, spec in TABLES.items():
+        recs = [
+            r
+            for r in records
+            if r["table"] == name and (profile_digest is None or r["profile_digest"] == profile_digest)
+        ]
+        if not recs:
+            continue
+        latest = recs[-1]["profile_digest"]  # one profile per table: the one of its latest record
+        recs = [r for r in recs if r["profile_digest"] == latest]
+        variants = spec["variants"]
+        header = [
+            "row",
+            *(f"success % {v}" for v in variants),
+            "paper %",
+            "subtasks reached % (in distribution)",
+            "re-grasp %",
+            "train min",
+            "eval min",
+        ]
+        rows, bars = [], []
+        for row in spec["rows"]:
+            rr = [r for r in recs if r["row"] == row]
+            if not rr:
+                continue
+            cells = [row]
+            for v in variants:
+                cells.append(mean_std([r["eval"][v]["success_rate"] for r in rr if v in r["eval"]]))
+            cells.append(_paper(name, row))
+            signals = rr[0]["eval"]["in_distribution"]["signal_rates"]
+            cells.append(", ".join(f"{s} {_signal_pct(rr, s):.0f}" for s in signals))
+            cells.append(f"{100 * np.mean([r['eval']['in_distribution']['regrasp_rate'] for r in rr]):.0f}")
+            cells.append(f"{np.mean([r['minutes']['train'] for r in rr]):.1f}")
+            cells.append(f"{np.mean([r['minutes']['eval'] for r in rr]):.1f}")
+            rows.append(cells)
+            first_signal = next(iter(signals), None)
+            bars.append(
+                (row, 100 * float(np.mean([r["eval"]["in_distribution"]["success_rate"] for r in rr])))
+            )
+            if first_signal:
+                bars.append(
+                    (
+                        f"{row}: {first_signal}",
+                        100
+                        * float(
+                            np.mean(
+                                [
+                                    r["eval"]["in_distribution"]["signal_rates"].get(first_signal, 0)
+                                    for r in rr
+                                ]
+                            )
+                        ),
+                    )
+                )
+        prof = recs[0]["profile"]
+        parts.append(
+            f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras'])})\n\n"
+            f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
+            f"{prof['steps']} steps of batch {prof['batch_size']}, {prof['image_size']} px images, "
+            f"{prof['rollouts']} rollouts per (row, seed), backbone trained from scratch.\n\n"
+            + table(header, rows)
+        )
+        charts[name] = bars
+    return "\n\n".join(parts), charts
+
+
+def _signal_pct(records: list[dict], signal: str) -> float:
+    return 100 * float(
+        np.mean([r["eval"]["in_distribution"]["signal_rates"].get(signal, 0) for r in records])
+    )
+
+
+def _paper(name: str, row: str) -> str:
+    base = row.rsplit("_", 1)[0] if name == "transport" else row
+    value = PAPER.get(name, {}).get(base)
+    if value is None:
+        return "-"
+    if name == "transport":
+        return str(value[0 if row.endswith("single") else 1])
+    if isinstance(value, tuple):
+        return " / ".join(f"{v:g}" for v in value)
+    return f"{value:g}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--table", choices=sorted(TABLES), action="append", default=[])
+    parser.add_argument("--rows", default="", help="comma-separated rows (default: all)")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--steps", type=int, default=None)
+    parser.add_argument("--rollouts", type=int, default=None)
+    parser.add_argument("--image-size", type=int, default=None)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--work", default=None, help="run folders (default: ~/.cache/rocoda_torch/paper_runs)"
+    )
+    parser.add_argument("--cache-dir", default=None, help="the Dataset cache (default: rocoda's)")
+    parser.add_argument("--store", default=None)
+    parser.add_argument("--report", action="store_true", help="only write the report from the store")
+    parser.add_argument("--quick", action="store_true", help="one row, one seed, a few hundred steps")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args()
+    if args.quick:
+        args.table = args.table or ["main"]
+        args.rows = args.rows or "mimicgen"
+        args.seeds = "0"
+        args.steps = args.steps or 300
+        args.rollouts = args.rollouts or 10
+    scratch = tempfile.TemporaryDirectory() if args.quick else None  # --quick measures afresh every time
+    if args.work is None:
+        args.work = scratch.name if scratch else str(Path.home() / ".cache" / "rocoda_torch" / "paper_runs")
+    store = Path(args.store) if args.store else (Path(scratch.name) / "quick.jsonl" if scratch else STORE)
+    profile = profile_of(args)
+    if not args.report:
+        for name in args.table or ["main"]:
+            rows = [r for r in args.rows.split(",") if r] or list(TABLES[name]["rows"])
+            unknown = [r for r in rows if r not in TABLES[name]["rows"]]
+            if unknown:
+                parser.error(f"table {name} has no rows {unknown}; its rows are {list(TABLES[name]['rows'])}")
+            prof = table_profile(name, profile, args)
+            for seed in (int(s) for s in args.seeds.split(",")):
+                for row in rows:
+                    done = {(r["table"], r["row"], r["seed"], r["profile_digest"]) for r in read_store(store)}
+                    if (name, row, seed, digest(prof)) in done:
+                        continue
+                    rec = run_one(name, row, seed, prof, args, store)
+                    print(
+                        f"{name}/{row}/seed{seed}: success "
+                        f"{rec['eval']['in_distribution']['success_rate']:.2f} "
+                        f"(train {rec['minutes']['train']:.1f} min, eval {rec['minutes']['eval']:.1f} min)",
+                        flush=True,
+                    )
+    records = read_store(store)
+    body, charts = report_tables(records, digest(profile) if args.quick else None)
+    results = {}
+    if args.quick and records:
+        last = [r for r in records if r["profile_digest"] == digest(profile)][-1]
+        results = {
+            "train_steps_per_s": last["train"]["train_steps_per_s"],
+            "rollout_steps_per_s": last["eval"]["in_distribution"]["rollout_steps_per_s"],
+            "success_rate": last["eval"]["in_distribution"]["success_rate"],
+        }
+    else:
+        for name, bars in charts.items():
+            bar_chart(
+                f"paper_{name}",
+                f"{name}: in-distribution success and first subtask (%)",
+                [("", bars)],
+                "%",
+                note="bars: task success; ': <signal>' bars: the first subtask reached",
+            )
+    report("paper_tables", "The paper's tables at CPU scale", body or "No records yet.", results, args.quick)
+    if not args.quick and not results:
+        for name in charts:
+            print(f"RESULT tables_with_records_{name}=1")
+    if args.quick and not math.isfinite(results.get("success_rate", math.nan)):
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""The rollout pictures of docs/results.md: for each table in the results store, the first rollout of the
+first seed of every row (the strip `rocoda eval` saved beside the run), labelled with the row's success
+rate and its subtasks. Writes docs/images/paper_rollouts_<table>.png. Needs the run folders the records
+point at (on the machine that ran them)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from rocoda_torch.pictures import label
+
+ROOT = Path(__file__).resolve().parent.parent
+
+STORE = ROOT / "benchmarks" / "results" / "paper_tables.jsonl"
+IMAGES = ROOT / "docs" / "images"
+
+
+def main() -> None:
+    records = [json.loads(line) for line in STORE.read_text().splitlines() if line.strip()]
+    tables: dict[str, list[dict]] = {}
+    for r in records:
+        tables.setdefault(r["table"], []).append(r)
+    for table, recs in tables.items():
+        rows, seen = [], set()
+        for r in recs:
+            if r["row"] in seen:
+                continue
+            strip = Path(r["run_dir"]) / f"eval_in_distribution_seed{1000 + r['seed']}.png"
+            if not strip.is_file():
+                print(f"skipping {table}/{r['row']}: {strip} is not on this machine", file=sys.stderr)
+                continue
+            seen.add(r["row"])
+            ev = r["eval"]["in_distribution"]
+            signals = ", ".join(f"{k} {100 * v:.0f}%" for k, v in ev["signal_rates"].items())
+            text = f"{r['row']} (seed {r['seed']}): success {100 * ev['success_rate']:.0f}%; {signals}"
+            rows.append(label(np.asarray(Image.open(strip).convert("RGB")), text))
+        if not rows:
+            continue
+        width = max(x.shape[1] for x in rows)
+        rows = [np.pad(x, ((0, 0), (0, width - x.shape[1]), (0, 0))) for x in rows]
+        out = IMAGES / f"paper_rollouts_{table}.png"
+        tmp = out.with_name(f".{out.name}.partial-{os.getpid()}.png")
+        Image.fromarray(np.concatenate(rows, axis=0)).save(tmp)
+        os.replace(tmp, out)
+        print(out)
+
+
+if __name__ == "__main__":
+    main()
