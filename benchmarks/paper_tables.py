@@ -136,6 +136,22 @@ TABLES: dict[str, dict] = {
         },
     },
 }
+# The main table's rows for a low-dim policy (proprio and object poses, no cameras, so no visual rows):
+# at CPU scale the image policy barely grasps in 3,000 steps, the low-dim one learns the subtasks.
+TABLES["main_lowdim"] = {
+    "task": "stack_three",
+    "cameras": [],
+    "variants": ["in_distribution"],
+    "profile": {"steps": 6000},
+    "rows": {
+        "vanilla": [],
+        "mimicgen": [se3()],
+        "rocoda_wo_visual_causal": [se3(), NOISE],
+        "rocoda_wo_visual": [se3(), *CAUSAL, NOISE],
+    },
+}
+PAPER_MAIN_LOWDIM = "main"  # its rows are compared with the image table's paper numbers
+
 # Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half
 # of 50 in-distribution rollouts (the bar; lerobot's ACT: 18 of 30 on the same kind of data).
 TABLES["sanity"] = {
@@ -386,10 +402,12 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
                 )
         prof = recs[0]["profile"]
         parts.append(
-            f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras'])})\n\n"
+            f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras']) or 'none: low-dim'})\n\n"
             f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
-            f"{prof['steps']} steps of batch {prof['batch_size']}, {prof['image_size']} px images, "
-            f"{prof['rollouts']} rollouts per (row, seed), backbone trained from scratch.\n\n"
+            f"{prof['steps']} steps of batch {prof['batch_size']}, "
+            + (f"{prof['image_size']} px images (backbone trained from scratch), " if spec["cameras"] else "")
+            + f"{prof['rollouts']} rollouts per (row, seed)"
+            + ". Success: task success at any step of the horizon; the last checkpoint.\n\n"
             + table(header, rows)
         )
         charts[name] = bars
@@ -404,6 +422,8 @@ def _signal_pct(records: list[dict], signal: str) -> float:
 
 def _paper(name: str, row: str) -> str:
     base = row.rsplit("_", 1)[0] if name == "transport" else row
+    if name == "main_lowdim":
+        name = PAPER_MAIN_LOWDIM
     value = PAPER.get(name, {}).get(base)
     if value is None:
         return "-"
