@@ -36,6 +36,7 @@ from _report import machine, report, table
 from rocoda_torch.eval.config import TrainConfig
 from rocoda_torch.eval.evaluate import evaluate
 from rocoda_torch.eval.train import train
+from rocoda_torch.sim.tasks import make_task
 
 ROOT = Path(__file__).resolve().parent.parent
 STORE = ROOT / "benchmarks" / "results" / "paper_tables.jsonl"
@@ -381,7 +382,7 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             cells.append(f"{np.mean([r['minutes']['train'] for r in rr]):.1f}")
             cells.append(f"{np.mean([r['minutes']['eval'] for r in rr]):.1f}")
             rows.append(cells)
-            first_signal = next(iter(signals), None)
+            first_signal = make_task(spec["task"]).subtasks[0].signal  # the task's first subtask
             bars.append(
                 (row, 100 * float(np.mean([r["eval"]["in_distribution"]["success_rate"] for r in rr])))
             )

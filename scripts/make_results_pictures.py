@@ -33,7 +33,7 @@ def main() -> None:
                 continue
             strip = Path(r["run_dir"]) / f"eval_in_distribution_seed{1000 + r['seed']}.png"
             if not strip.is_file():
-                print(f"skipping {table}/{r['row']}: {strip} is not on this machine", file=sys.stderr)
+                print(f"skipping {table}/{r['row']}: no {strip} (low-dim runs record none)", file=sys.stderr)
                 continue
             seen.add(r["row"])
             ev = r["eval"]["in_distribution"]
