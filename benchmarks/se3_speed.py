@@ -57,9 +57,20 @@ def main() -> None:
     attempts = 10 if args.quick else 50
     tasks = ["stack_three"] if args.quick else sorted(TASKS)
     rows, results, chart = [], {}, {"rate": [], "speed": []}
-    for name in tasks:
-        demos, _ = collect_expert_demos(name, 10, seed=0, cameras=())
-        se3 = SE3Retarget(attempts, mode="attempts")
+    # The insertion tasks also without action noise: MimicGen's default noise (0.05 of the delta scale, about
+    # 2.5 mm a step) is of the order of their 3-4 mm clearances.
+    runs = [(name, {}) for name in tasks]
+    if not args.quick:
+        tight = [name for name in ("coffee", "three_piece_assembly") if name in tasks]
+        runs += [(name, {"action_noise": 0.0}) for name in tight]
+    sources = {}
+    for name, extra in runs:
+        if name not in sources:
+            sources[name], _ = collect_expert_demos(name, 10, seed=0, cameras=())
+        demos = sources[name]
+        se3 = SE3Retarget(attempts, mode="attempts", **extra)
+        label = name + "".join(f" ({k} {v})" for k, v in extra.items())
+        suffix = "_noise0" if extra else ""
         r = se3.retargeter(demos)
         trials, elapsed, bare = timed_trials(r, attempts)
         steps = sum(t.steps for t in trials)
@@ -67,7 +78,7 @@ def main() -> None:
         causes = Counter(t.cause for t in trials if not t.success)
         rows.append(
             [
-                name,
+                label,
                 f"{wins}/{attempts}",
                 f"{100 * wins / attempts:.0f}%",
                 f"{attempts / elapsed:.2f}",
@@ -76,9 +87,10 @@ def main() -> None:
                 "; ".join(f"{c} x{n}" for c, n in causes.most_common()) or "-",
             ]
         )
-        chart["rate"].append((name, 100 * wins / attempts))
-        chart["speed"].append((name, attempts / elapsed))
-        if name == "stack_three":
+        chart["rate"].append((label, 100 * wins / attempts))
+        chart["speed"].append((label, attempts / elapsed))
+        results[f"se3_success_{name}{suffix}"] = wins / attempts
+        if name == "stack_three" and not extra:
             results["trials_per_s"] = attempts / elapsed
             results["physics_ratio_vs_bare"] = elapsed / bare
             results["success_rate"] = wins / attempts

@@ -156,9 +156,8 @@ class CounterfactualSampler:
         m = scene.model
         self._slices = {}
         for name in scene.object_names:
-            qp, qv = scene.object_qpos_slice(name), scene.object_qvel_slice(name)
-            idx = np.r_[1 + qp.start : 1 + qp.stop, 1 + m.nq + qv.start : 1 + m.nq + qv.stop]
-            self._slices[name] = idx
+            # An articulated object's inner joints (a lid's hinge) travel with its pose.
+            self._slices[name] = scene.object_state_index(name)
         self._entity_index = {e.name: i for i, e in enumerate(scene.entities)}
         self._fingers: dict[str, np.ndarray] = {}
         self._free: dict[str, dict[str, np.ndarray]] = {}

@@ -188,11 +188,7 @@ class ControlledEnv(ABC):
             obs[f"{arm}_eef_pos"] = T[:3, 3].copy()
             obs[f"{arm}_eef_quat"] = quat_wxyz_to_xyzw(quat_from_matrix(T[:3, :3]))
             obs[f"{arm}_gripper_qpos"] = self.gripper_qpos(ctrl.finger_positions()[None])[0]
-        parts = []
-        for name in self.objects:
-            pos, quat = self.scene.object_pose(name)
-            parts.append(np.concatenate((pos, quat_wxyz_to_xyzw(quat))))
-        obs["object"] = np.concatenate(parts) if parts else np.zeros(0)
+        obs["object"] = self.object_obs_of(self.scene.get_state())[0]
         return obs
 
     def object_poses_of(self, states: np.ndarray) -> dict[str, np.ndarray]:
@@ -206,13 +202,16 @@ class ControlledEnv(ABC):
         return out
 
     def object_obs_of(self, states: np.ndarray) -> np.ndarray:
-        """The 'object' observation of `observe()` along flat states, without simulating."""
+        """The 'object' observation of `observe()` along flat states, without simulating: per object,
+        position, quaternion xyzw and the positions of the joints inside it (none for a rigid object)."""
         states = np.atleast_2d(states)
         parts = []
         for name in self.objects:
             qp = self.scene.object_qpos_slice(name)
             q = states[:, 1 + qp.start : 1 + qp.stop]
-            parts.append(np.concatenate((q[:, :3], quat_wxyz_to_xyzw(q[:, 3:7])), axis=1))
+            # An articulated object's joint positions (a lid's angle) follow its pose.
+            inner = states[:, 1 + self.scene.object_joint_qpos_index(name)]
+            parts.append(np.concatenate((q[:, :3], quat_wxyz_to_xyzw(q[:, 3:7]), inner), axis=1))
         return np.concatenate(parts, axis=1) if parts else np.zeros((len(states), 0))
 
     def observations_of(self, states: np.ndarray, eef_poses: np.ndarray) -> dict[str, np.ndarray]:

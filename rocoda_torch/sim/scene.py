@@ -65,6 +65,7 @@ class Scene:
                 raise ValueError(f"object {name!r} must be a body with a free joint")
             self._object_qpos[name] = int(model.jnt_qposadr[jnt])
             self._object_qvel[name] = int(model.jnt_dofadr[jnt])
+        self._articulations = {n: self._inner_joints(b) for n, b in object_bodies.items()}
         for name in fixtures:
             self._id(mujoco.mjtObj.mjOBJ_BODY, name)
         self.geom_entity = self._geom_entities()
@@ -184,6 +185,60 @@ class Scene:
     def object_qvel_slice(self, name: str) -> slice:
         v = self._object_qvel[self._check_object(name)]
         return slice(v, v + 6)
+
+    def _inner_joints(self, body_name: str) -> tuple[int, ...]:
+        """Hinge and slide joints inside an object's body tree (a lid, a drawer): part of its state."""
+        m = self.model
+        root = self.body_id(body_name)
+        out = []
+        for j in range(m.njnt):
+            kind = int(m.jnt_type[j])  # mujoco 4's enums do not compare equal to numpy integers
+            if kind == int(mujoco.mjtJoint.mjJNT_FREE):
+                continue
+            b = int(m.jnt_bodyid[j])
+            while b not in (0, root):
+                b = int(m.body_parentid[b])
+            if b == root:
+                if kind not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                    raise ValueError(f"object {body_name!r}: only hinge and slide joints may sit inside it")
+                out.append(j)
+        return tuple(out)
+
+    def object_joints(self, name: str) -> tuple[str, ...]:
+        """Names of the hinge / slide joints inside an object (empty for a rigid one)."""
+        m = self.model
+        return tuple(
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or str(j)
+            for j in self._articulations[self._check_object(name)]
+        )
+
+    def object_joint_qpos_index(self, name: str) -> np.ndarray:
+        """qpos addresses of the joints inside an object, in `object_joints` order."""
+        m = self.model
+        return np.array([m.jnt_qposadr[j] for j in self._articulations[self._check_object(name)]], dtype=int)
+
+    def object_state_index(self, name: str) -> np.ndarray:
+        """Indices into the flat `[time, qpos, qvel]` state of everything that is this object's state: its
+        free joint's pose and velocity and the position and velocity of the joints inside it."""
+        m = self.model
+        qp, qv = self.object_qpos_slice(name), self.object_qvel_slice(name)
+        inner = self._articulations[name]
+        return np.r_[
+            1 + qp.start : 1 + qp.stop,
+            [1 + m.jnt_qposadr[j] for j in inner],
+            1 + m.nq + qv.start : 1 + m.nq + qv.stop,
+            [1 + m.nq + m.jnt_dofadr[j] for j in inner],
+        ].astype(np.int64)
+
+    def set_joint_position(self, joint: str, value: float) -> None:
+        """Set one hinge / slide joint and zero its velocity; call `forward()` before reading poses."""
+        j = self._id(mujoco.mjtObj.mjOBJ_JOINT, joint)
+        self.data.qpos[self.model.jnt_qposadr[j]] = value
+        self.data.qvel[self.model.jnt_dofadr[j]] = 0.0
+
+    def joint_position(self, joint: str) -> float:
+        j = self._id(mujoco.mjtObj.mjOBJ_JOINT, joint)
+        return float(self.data.qpos[self.model.jnt_qposadr[j]])
 
     def body_pose_matrix(self, body: str) -> np.ndarray:
         """4x4 world pose of a body (from the last forward pass)."""

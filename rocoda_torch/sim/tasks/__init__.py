@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 from .base import Placement, Subtask, Task
+from .coffee import Coffee
 from .pick_place import PickPlace
 from .stack_three import StackThree
+from .three_piece_assembly import ThreePieceAssembly
 from .transport import Transport
 
-TASKS: dict[str, type[Task]] = {"stack_three": StackThree, "pick_place": PickPlace, "transport": Transport}
+TASKS: dict[str, type[Task]] = {
+    "stack_three": StackThree,
+    "pick_place": PickPlace,
+    "transport": Transport,
+    "coffee": Coffee,
+    "three_piece_assembly": ThreePieceAssembly,
+}
 DEFAULT_TASK = "stack_three"
 
 

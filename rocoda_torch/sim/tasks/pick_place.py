@@ -19,11 +19,12 @@ import mujoco
 import numpy as np
 
 from ..expert import CLOSE, OPEN, ArmProgram, Do, Expert, Hold, MoveTo, gripper_yaw, top_down
-from ..mjcf import TABLE_TOP, TEXTURES, camera_xml, fmt, world_xml
+from ..mjcf import TABLE_TOP, TEXTURES, fmt, world_xml
 from ..scene import Scene
+from . import vocabulary
 from .base import Placement, Subtask, Task
+from .vocabulary import ARM, SINGLE_ARM_BASE, open_box_geoms, single_arm_agentview_xml
 
-ARM = "robot0"
 TARGET = "tomato_sauce"
 MAX_DISTRACTORS = 5
 
@@ -88,10 +89,6 @@ PARK_Y0, PARK_DY = -0.5, 0.25
 CARRY_HEIGHT = (0.17, 0.2)  # fingertip point above the table while carrying the target
 
 
-def agentview_xml() -> str:
-    return camera_xml("agentview", (0.62, 0.0, 1.42), (-0.12, 0.0, 0.8), fovy=50)
-
-
 def grocery_xml(g: Grocery, material: str = "") -> str:
     mat = f' material="{material}"' if material else ""
     return (
@@ -103,22 +100,16 @@ def grocery_xml(g: Grocery, material: str = "") -> str:
 
 def basket_xml(material: str = "") -> str:
     """Floor and four walls; the walls stand on the floor's rim so the inner area is exactly square."""
-    mat = f' material="{material}"' if material else ""
-    t, inner, h = BASKET_WALL, BASKET_INNER_HALF, BASKET_WALL_HEIGHT / 2
-    outer = inner + 2 * t
-    wall_z = 2 * t + h
-    boxes = {
-        "floor": ((0, 0, t), (outer, outer, t)),
-        "wall_px": ((inner + t, 0, wall_z), (t, outer, h)),
-        "wall_nx": ((-inner - t, 0, wall_z), (t, outer, h)),
-        "wall_py": ((0, inner + t, wall_z), (inner, t, h)),
-        "wall_ny": ((0, -inner - t, wall_z), (inner, t, h)),
-    }
-    geoms = "".join(
-        f'<geom name="basket_{part}" type="box" pos="{fmt(pos)}" size="{fmt(size)}" '
-        f'rgba="{fmt(BASKET_RGBA)}" '
-        f'class="rocoda_fixture"{mat}/>'
-        for part, (pos, size) in boxes.items()
+    t = BASKET_WALL
+    geoms = open_box_geoms(
+        "basket",
+        (BASKET_INNER_HALF, BASKET_INNER_HALF),
+        floor=t,
+        wall=t,
+        height=BASKET_WALL_HEIGHT,
+        rgba=BASKET_RGBA,
+        walls_on_floor=True,
+        material=material,
     )
     return f'<body name="basket" pos="{fmt((*BASKET_POS, TABLE_TOP))}">{geoms}</body>'
 
@@ -132,12 +123,7 @@ def park_pose(name: str) -> tuple[np.ndarray, np.ndarray]:
 
 def grasped(scene: Scene, obj: str = TARGET, lift: float = 0.01) -> bool:
     """Both fingers touch `obj` and it is at least `lift` above its resting height on the table."""
-    obj_geoms = scene.entity_geoms(obj)
-    touching = all(
-        scene.geoms_in_contact(scene.body_geoms(f), obj_geoms) for f in scene.arm_specs[ARM].finger_bodies
-    )
-    pos, _ = scene.object_pose(obj)
-    return bool(touching and pos[2] > TABLE_TOP + BY_NAME[obj].half_height + lift)
+    return vocabulary.grasped(scene, ARM, obj, BY_NAME[obj].half_height, lift)
 
 
 def in_basket(scene: Scene, obj: str = TARGET) -> bool:
@@ -194,9 +180,9 @@ class PickPlace(Task):
         bodies = basket_xml(material) + "".join(grocery_xml(g, material) for g in GROCERIES)
         return world_xml(
             self.name,
-            arms=[("robot0_", (-0.56, 0.0, TABLE_TOP), 0.0)],
+            arms=[("robot0_", SINGLE_ARM_BASE, 0.0)],
             bodies=bodies,
-            cameras=agentview_xml(),
+            cameras=single_arm_agentview_xml(),
         )
 
     # ---- initial states ------------------------------------------------------------------------------

@@ -3,38 +3,30 @@ green, then blue (the paper's Three Block Stack; colour is causal, so colour jit
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from ..expert import (
-    CLOSE,
-    OPEN,
-    ArmProgram,
-    Do,
-    Expert,
-    Hold,
-    MoveTo,
-    gripper_yaw,
-    nearest_symmetric_yaw,
-    top_down,
-)
-from ..mjcf import TABLE_TOP, box_object_xml, camera_xml, world_xml
+from ..expert import OPEN, ArmProgram, Expert, Hold
+from ..mjcf import box_object_xml, world_xml
 from ..scene import Scene
 from .base import Placement, Subtask, Task
+from .vocabulary import (
+    ARM,
+    SINGLE_ARM_BASE,
+    Style,
+    pick_and_place_steps,
+    released,
+    single_arm_agentview_xml,
+    yaw_of,
+)
+from .vocabulary import grasped as grasped_above
 
 HALF = 0.021  # cube half size (robosuite's stack cubes are 0.02-0.025)
-ARM = "robot0"
 ORDER = ("cube_red", "cube_green", "cube_blue")  # bottom to top
 COLOURS = {
     "cube_red": (0.85, 0.12, 0.1, 1),
     "cube_green": (0.1, 0.7, 0.2, 1),
     "cube_blue": (0.12, 0.25, 0.85, 1),
 }
-
-
-def agentview_xml() -> str:
-    return camera_xml("agentview", (0.62, 0.0, 1.42), (-0.12, 0.0, 0.8), fovy=50)
 
 
 def on_top(scene: Scene, upper: str, lower: str, half: float = HALF) -> bool:
@@ -48,15 +40,7 @@ def on_top(scene: Scene, upper: str, lower: str, half: float = HALF) -> bool:
 
 def grasped(scene: Scene, arm: str, obj: str, lift: float = 0.01) -> bool:
     """Both fingers touch `obj` and it is off the table by `lift`."""
-    names = scene.arm_specs[arm]
-    obj_geoms = scene.entity_geoms(obj)
-    touching = all(scene.geoms_in_contact(scene.body_geoms(f), obj_geoms) for f in names.finger_bodies)
-    pos, _ = scene.object_pose(obj)
-    return bool(touching and pos[2] > TABLE_TOP + HALF + lift)
-
-
-def released(scene: Scene, arm: str, obj: str) -> bool:
-    return not scene.in_contact(arm, obj)
+    return grasped_above(scene, arm, obj, HALF, lift)
 
 
 class StackThree(Task):
@@ -79,9 +63,9 @@ class StackThree(Task):
         cubes = "".join(box_object_xml(n, (HALF,) * 3, COLOURS[n]) for n in ORDER)
         return world_xml(
             self.name,
-            arms=[("robot0_", (-0.56, 0.0, TABLE_TOP), 0.0)],
+            arms=[("robot0_", SINGLE_ARM_BASE, 0.0)],
             bodies=cubes,
-            cameras=agentview_xml(),
+            cameras=single_arm_agentview_xml(),
         )
 
     def placements(self) -> dict[str, Placement]:
@@ -106,76 +90,17 @@ class StackThree(Task):
         )
 
     def make_expert(self, env, rng: np.random.Generator) -> Expert:
-        steps = pick_and_place_steps(rng, "cube_green", "cube_red", HALF, HALF)
-        steps += pick_and_place_steps(rng, "cube_blue", "cube_green", HALF, HALF)
+        steps = pick_and_place_steps(Style.draw(rng), "cube_green", on_cube("cube_red"))
+        steps += pick_and_place_steps(Style.draw(rng), "cube_blue", on_cube("cube_green"))
         steps.append(Hold(OPEN, 4))
         return Expert({ARM: ArmProgram(ARM, steps)})
 
 
-def pick_and_place_steps(
-    rng: np.random.Generator, obj: str, support: str, obj_half: float, support_half: float, arm: str = ARM
-) -> list:
-    """Grasp `obj` from above and set it down centred on `support`, with demo-to-demo variation in speed,
-    approach height and grasp depth, as a human teleoperator's demos would have."""
-    speed = rng.uniform(0.014, 0.022)
-    approach = rng.uniform(0.07, 0.11)
-    grasp_dz = rng.uniform(-0.004, 0.004)
-    memory: dict[str, float] = {}
+def on_cube(support: str):
+    """Where a cube goes to sit on `support`: centred one cube height above it, turned its way."""
 
-    def above_obj(env):
-        return _over(env, arm, obj, approach)
+    def place(env):
+        T = env.scene.object_pose_matrix(support)
+        return T[:3, 3] + np.array([0.0, 0.0, 2 * HALF]), yaw_of(T[:3, :3])
 
-    def at_obj(env):
-        return _over(env, arm, obj, grasp_dz)
-
-    def remember_grasp(env):
-        # The held object's height below the fingertip point and its yaw relative to the gripper.
-        tcp = env.controllers[arm].eef_pose()
-        pos, R = _pose(env, obj)
-        memory["dz"] = tcp[2, 3] - pos[2]
-        memory["rel_yaw"] = _yaw(R) - gripper_yaw(tcp)
-
-    def place_pose(env, clearance):
-        pos, R = _pose(env, support)
-        current = gripper_yaw(env.controllers[arm].eef_pose())
-        yaw = nearest_symmetric_yaw(_yaw(R) - memory["rel_yaw"], current)
-        z = pos[2] + support_half + obj_half + memory["dz"] + clearance
-        return top_down((pos[0], pos[1], z), yaw)
-
-    def lifted(env):
-        T = env.controllers[arm].eef_pose().copy()
-        T[2, 3] = TABLE_TOP + 0.18
-        return T
-
-    return [
-        MoveTo(above_obj, OPEN, speed=speed),
-        MoveTo(at_obj, OPEN, speed=0.01, tol=0.004),
-        Hold(CLOSE, 8),
-        Do(remember_grasp),
-        MoveTo(lifted, CLOSE, speed=speed),
-        MoveTo(lambda env: place_pose(env, 0.05), CLOSE, speed=speed),
-        MoveTo(lambda env: place_pose(env, 0.004), CLOSE, speed=0.008, tol=0.003, max_steps=60),
-        Hold(OPEN, 6),
-        MoveTo(lambda env: _raised(env, arm, 0.08), OPEN, speed=speed),
-    ]
-
-
-def _pose(env, name: str) -> tuple[np.ndarray, np.ndarray]:
-    T = env.scene.object_pose_matrix(name)
-    return T[:3, 3].copy(), T[:3, :3].copy()
-
-
-def _yaw(R: np.ndarray) -> float:
-    return math.atan2(R[1, 0], R[0, 0])
-
-
-def _over(env, arm: str, obj: str, dz: float) -> np.ndarray:
-    pos, R = _pose(env, obj)
-    current = gripper_yaw(env.controllers[arm].eef_pose())
-    return top_down((pos[0], pos[1], pos[2] + dz), nearest_symmetric_yaw(_yaw(R), current))
-
-
-def _raised(env, arm: str, dz: float) -> np.ndarray:
-    T = env.controllers[arm].eef_pose().copy()
-    T[2, 3] += dz
-    return T
+    return place

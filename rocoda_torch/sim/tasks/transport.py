@@ -27,6 +27,17 @@ from ..expert import (
 from ..mjcf import TABLE_TOP, box_object_xml, camera_xml, fmt, world_xml
 from ..scene import Scene
 from .base import Placement, Subtask, Task
+from .vocabulary import (
+    carry_pose,
+    fingers_on,
+    grasp_in_object,
+    grasp_pose,
+    lifted,
+    open_box_geoms,
+    raised,
+    resting,
+    touched_by_arm,
+)
 
 GIVER, TAKER = "robot0", "robot1"
 BASE_X = 0.65  # the arms' bases sit at x = -BASE_X and +BASE_X, facing each other
@@ -47,9 +58,6 @@ BINS = {  # name: (centre on the table, inner half size)
 }
 BIN_RGBA = {"bin_front": (0.25, 0.45, 0.7, 1), "target_bin": (0.35, 0.6, 0.35, 1)}
 
-LIFT = 0.01  # how far off its resting height an object must be to count as lifted
-REST_SPEED = 0.05  # m/s below which an object counts as resting
-
 
 # ---- model -----------------------------------------------------------------------------------------
 def hammer_xml() -> str:
@@ -66,19 +74,14 @@ def hammer_xml() -> str:
 
 def bin_xml(name: str, centre, inner_half, rgba) -> str:
     """A static open box on the table: a floor plate and four low walls around `inner_half`."""
-    ix, iy = inner_half
-    wz = BIN_WALL_HEIGHT / 2
-    walls = [  # (position, half size) in the bin's frame, whose origin is on the table top
-        ((0.0, 0.0, BIN_FLOOR), (ix + 2 * BIN_WALL, iy + 2 * BIN_WALL, BIN_FLOOR)),
-        ((ix + BIN_WALL, 0.0, wz), (BIN_WALL, iy + 2 * BIN_WALL, wz)),
-        ((-ix - BIN_WALL, 0.0, wz), (BIN_WALL, iy + 2 * BIN_WALL, wz)),
-        ((0.0, iy + BIN_WALL, wz), (ix, BIN_WALL, wz)),
-        ((0.0, -iy - BIN_WALL, wz), (ix, BIN_WALL, wz)),
-    ]
-    geoms = "".join(
-        f'<geom name="{name}_part{i}" type="box" pos="{fmt(p)}" size="{fmt(s)}" rgba="{fmt(rgba)}" '
-        f'class="rocoda_fixture"/>'
-        for i, (p, s) in enumerate(walls)
+    geoms = open_box_geoms(
+        name,
+        inner_half,
+        floor=BIN_FLOOR,
+        wall=BIN_WALL,
+        height=BIN_WALL_HEIGHT,
+        rgba=rgba,
+        walls_on_floor=False,
     )
     return f'<body name="{name}" pos="{fmt((centre[0], centre[1], TABLE_TOP))}">{geoms}</body>'
 
@@ -89,21 +92,6 @@ def agentview_xml() -> str:
 
 
 # ---- state tests -----------------------------------------------------------------------------------
-def fingers_on(scene: Scene, arm: str, obj: str) -> bool:
-    obj_geoms = scene.entity_geoms(obj)
-    return all(
-        scene.geoms_in_contact(scene.body_geoms(f), obj_geoms) for f in scene.arm_specs[arm].finger_bodies
-    )
-
-
-def lifted(scene: Scene, obj: str, rest_height: float) -> bool:
-    return bool(scene.object_pose(obj)[0][2] > TABLE_TOP + rest_height + LIFT)
-
-
-def resting(scene: Scene, obj: str) -> bool:
-    return bool(np.linalg.norm(scene.data.qvel[scene.object_qvel_slice(obj)][:3]) < REST_SPEED)
-
-
 def inside_bin(scene: Scene, obj: str, bin_name: str) -> bool:
     """The object's centre lies within the bin's inner walls, below their top, and it touches the bin."""
     (cx, cy), (ix, iy) = BINS[bin_name]
@@ -111,10 +99,6 @@ def inside_bin(scene: Scene, obj: str, bin_name: str) -> bool:
     within = abs(pos[0] - cx) < ix and abs(pos[1] - cy) < iy
     low = pos[2] < TABLE_TOP + BIN_WALL_HEIGHT + 0.01
     return bool(within and low and scene.in_contact(obj, bin_name))
-
-
-def touched_by_arm(scene: Scene, obj: str) -> bool:
-    return any(scene.in_contact(arm, obj) for arm in scene.arm_specs)
 
 
 # ---- the task --------------------------------------------------------------------------------------
@@ -323,40 +307,3 @@ def taker_handover_steps(rng: np.random.Generator, flags: dict[str, bool]) -> li
         Hold(OPEN, 6),
         MoveTo(lambda env: raised(env, TAKER, 0.1), OPEN, speed=speed),
     ]
-
-
-# ---- poses for the expert --------------------------------------------------------------------------
-def _yaw(R: np.ndarray) -> float:
-    return math.atan2(R[1, 0], R[0, 0])
-
-
-def grasp_pose(env, arm: str, obj: str, grip, above: float, period: float = math.pi) -> np.ndarray:
-    """Top-down at the grasp point `grip` (in the object's frame), raised by `above`, fingers closing across
-    the object's y axis; of the symmetric wrist yaws, the one nearest the arm's current yaw."""
-    T = env.scene.object_pose_matrix(obj)
-    point = T[:3, :3] @ np.asarray(grip) + T[:3, 3]
-    current = gripper_yaw(env.controllers[arm].eef_pose())
-    yaw = nearest_symmetric_yaw(_yaw(T[:3, :3]), current, period)
-    return top_down(point + np.array([0.0, 0.0, above]), yaw)
-
-
-def grasp_in_object(env, arm: str, obj: str) -> tuple[np.ndarray, float]:
-    """Where the fingertip point sits in the held object's frame, and the wrist yaw relative to it."""
-    T = env.scene.object_pose_matrix(obj)
-    tcp = env.controllers[arm].eef_pose()
-    offset = T[:3, :3].T @ (tcp[:3, 3] - T[:3, 3])
-    return offset, gripper_yaw(tcp) - _yaw(T[:3, :3])
-
-
-def carry_pose(env, arm: str, centre, yaw: float, grip: np.ndarray, rel_yaw: float) -> np.ndarray:
-    """The gripper pose that puts a held object, lying flat, at `centre` with heading `yaw`."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    point = np.asarray(centre) + np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ grip
-    current = gripper_yaw(env.controllers[arm].eef_pose())
-    return top_down(point, nearest_symmetric_yaw(yaw + rel_yaw, current, 2 * math.pi))
-
-
-def raised(env, arm: str, dz: float) -> np.ndarray:
-    T = env.controllers[arm].eef_pose().copy()
-    T[2, 3] += dz
-    return T
