@@ -114,6 +114,17 @@ def test_phases_and_partitions(demos):
 
 
 def test_se3_retarget_assembles_in_new_scenes(env, demos):
-    out, report = SE3Retarget(1, action_noise=0.0, max_attempts=60).generate(demos, seed=0)
-    assert len(out) == 1, report.causes
-    assert assembled(env.model, out[0].states[-1])
+    out, report = SE3Retarget(2, max_attempts=20).generate(demos, seed=0)
+    assert len(out) == 2, report.causes
+    for ep in out:
+        assert assembled(env.model, ep.states[-1])
+
+
+def test_held_object_correction_is_what_makes_tight_insertions_work(demos):
+    """MimicGen's replay moves the hand's path only; a piece that sits a few millimetres differently in the
+    fingers than in the source then misses a 3 mm socket. Correcting for the held object fixes that."""
+    rates = {}
+    for corrected in (True, False):  # MimicGen's default action noise (0.05) in both
+        out, _ = SE3Retarget(20, mode="attempts", held_object_correction=corrected).generate(demos, seed=4)
+        rates[corrected] = len(out) / 20
+    assert rates[True] >= 0.5 and rates[False] <= 0.2, rates

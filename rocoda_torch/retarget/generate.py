@@ -29,6 +29,15 @@ STREAM = 0x5E3  # random stream id of retargeting
 SELECTIONS = ("random", "nearest")
 
 
+MAX_HELD_SHIFT = 0.03  # metres: a larger in-hand difference is another grasp, not an offset to correct
+MAX_HELD_TURN = 0.5  # radians
+
+
+def _small(C: np.ndarray) -> bool:
+    dp, dr = pose_distance(C, np.eye(4))
+    return dp < MAX_HELD_SHIFT and dr < MAX_HELD_TURN
+
+
 @dataclass(frozen=True)
 class RetargetConfig:
     selection: str = "nearest"  # or "random"
@@ -49,6 +58,11 @@ class RetargetConfig:
     require_final_success: bool = True
     final_hold_steps: int = 5  # steps holding the last pose after the last segment, for the task to settle
     max_steps_factor: float = 2.0  # a trial may run this many times the longest source demo
+    # A segment that starts with an object in the hand (its previous subtask grasped it) is also corrected
+    # for how that object sits in the hand compared with the source at the same moment, so the object, not
+    # just the hand, follows the source's path relative to the target: a few millimetres of grasp offset
+    # decide a tight insertion. False is MimicGen's behaviour (the hand's path only).
+    held_object_correction: bool = True
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -72,12 +86,14 @@ class Trial:
 class _ArmState:
     subtasks: list[Subtask]
     k: int = 0
-    # (pose, gripper, joint targets or None, subtask index or -1, tracking or None); tracking is
-    # (object, its source pose, the source target pose) for a path that follows a moving object.
+    # (pose, gripper, joint targets or None, subtask index or -1, tracking or None, held or None); tracking
+    # is (object, its source pose, the source target pose) for a path that follows a moving object; held is
+    # (object, its in-hand pose in the source at this step or None, the pose before the held correction).
     queue: list[tuple] = field(default_factory=list)
     last_target: np.ndarray | None = None
     last_grip: float = -1.0
     last_q: np.ndarray | None = None
+    correction: np.ndarray | None = None  # the last held-object correction measured
 
     @property
     def finished(self) -> bool:
@@ -202,7 +218,41 @@ class Retargeter:
         i = self._select(arm, st, sub, rng)
         s, e = self._bounds_of(i)[arm][st.k]
         T = self._transform(sub.target, self.sources[i], s)
-        return self._enqueue(arm, st, i, s, e, T, segments)
+        C = self._held_correction(arm, st, i, s) if self.config.held_object_correction else None
+        return self._enqueue(arm, st, i, s, e, T, segments, correction=C, held=st.subtasks[st.k - 1].target)
+
+    def _held_correction(self, arm: str, st: _ArmState, i: int, s: int) -> np.ndarray | None:
+        """Right-multiplied onto the segment's hand poses: puts the object held now where the source's
+        held object was relative to the hand at step s (of the poses its symmetry makes equivalent, the
+        nearest). None when nothing is held, or when the two grasps differ too much to be the same grasp."""
+        if st.k == 0:
+            return None
+        obj = st.subtasks[st.k - 1].target
+        src = self.sources[i]
+        a = self.arms.index(arm)
+        if obj not in self.env.objects or src.gripper[s, a] <= 0 or st.last_grip <= 0:
+            return None
+        scene = self.env.scene
+        fingers = scene.arm_specs[arm].finger_bodies
+        if not fingers or not all(
+            scene.geoms_in_contact(scene.body_geoms(f), scene.entity_geoms(obj)) for f in fingers
+        ):
+            return None
+        held_now = np.linalg.solve(self.env.controllers[arm].eef_pose(), scene.object_pose_matrix(obj))
+        held_src = np.linalg.solve(src.eef[s, a], src.objects[obj][s])
+        C = symmetric_transform(held_src, held_now, self.env.symmetries.get(obj))
+        return C if _small(C) else None
+
+    def _held_now(self, arm: str, obj: str, held_src: np.ndarray) -> np.ndarray | None:
+        """The held-object correction at this step (see `_held_correction`), from the source's in-hand
+        pose at the matching source step; None once the fingers no longer hold the object."""
+        scene = self.env.scene
+        fingers = scene.arm_specs[arm].finger_bodies
+        if not all(scene.geoms_in_contact(scene.body_geoms(f), scene.entity_geoms(obj)) for f in fingers):
+            return None
+        held_now = np.linalg.solve(self.env.controllers[arm].eef_pose(), scene.object_pose_matrix(obj))
+        C = symmetric_transform(held_src, held_now, self.env.symmetries.get(obj))
+        return C if _small(C) else None
 
     def _plan_sync(self, label: str, arm: str, arms: dict[str, _ArmState], rng, segments: list[dict]) -> str:
         """A coordinated subtask, from one source demo. Its members' segments start at different source
@@ -300,10 +350,15 @@ class Retargeter:
             self.env.scene.object_pose_matrix(target), source_pose, order, upright=self.config.upright
         )
 
-    def _path(self, arm: str, i: int, s: int, e: int, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _path(
+        self, arm: str, i: int, s: int, e: int, T: np.ndarray, correction: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         src = self.sources[i]
         a = self.arms.index(arm)
-        return transform_path(T, src.target[s:e, a]), src.gripper[s:e, a]
+        poses = transform_path(T, src.target[s:e, a])
+        if correction is not None:
+            poses = poses @ correction
+        return poses, src.gripper[s:e, a]
 
     def _bridge_len(self, arm: str, st: _ArmState, path: np.ndarray) -> int:
         """Steps bridging the last commanded pose into `path`; none when the gap is no larger than one
@@ -327,10 +382,13 @@ class Retargeter:
         pad: int = 0,
         advance: bool = True,
         track: str | None = None,
+        correction: np.ndarray | None = None,
+        held: str | None = None,
     ) -> str:
-        """Queue the bridge into source steps [s, e) moved by T, then those steps. `advance=False` queues
-        a lead-in that does not finish the subtask (no signal is checked at its end)."""
-        poses, grips = self._path(arm, i, s, e, T)
+        """Queue the bridge into source steps [s, e) moved by T (then by `correction` in the hand's frame),
+        then those steps. `advance=False` queues a lead-in that does not finish the subtask (no signal is
+        checked at its end)."""
+        poses, grips = self._path(arm, i, s, e, T, correction)
         n_bridge = self._bridge_len(arm, st, poses)
         bridge = interpolate(st.last_target, poses[0], n_bridge)
         hold = np.repeat(st.last_target[None], pad, axis=0)
@@ -343,6 +401,23 @@ class Retargeter:
             lead = pad + n_bridge
             for j in range(e - s):
                 tracks[lead + j] = (track, src.objects[track][s + j], src.target[s + j, a])
+        # With an object in the hand (and end-effector actions), the correction is renewed every step while
+        # the source's gripper stays closed: the fingers are servoed apart and the object shifts in them as
+        # the arm accelerates, so the grasp is measured again, as a teleoperator watching it would.
+        helds: list = [None] * len(all_poses)
+        if correction is not None and held is not None and not self.kin:
+            src = self.sources[i]
+            a = self.arms.index(arm)
+            base = all_poses @ np.linalg.inv(correction)
+            lead = pad + n_bridge
+            for j in range(len(all_poses)):
+                t = s + max(0, j - lead)
+                # Measured while the source still holds it; after the release the last correction stays.
+                held_src = None
+                if src.gripper[t, a] > 0:
+                    held_src = np.linalg.solve(src.eef[t, a], src.objects[held][t])
+                helds[j] = (held, held_src, base[j])
+            st.correction = correction
         qs = [None] * len(all_poses)
         if self.kin:
             # Tracked steps get their joint targets when they are reached (their pose is not known yet).
@@ -355,7 +430,8 @@ class Retargeter:
         k = st.k
         tag = k if advance else -1
         st.queue = [
-            (p, float(g), q, tag, tr) for p, g, q, tr in zip(all_poses, all_grips, qs, tracks, strict=True)
+            (p, float(g), q, tag, tr, h)
+            for p, g, q, tr, h in zip(all_poses, all_grips, qs, tracks, helds, strict=True)
         ]
         if advance:
             st.k += 1
@@ -370,6 +446,7 @@ class Retargeter:
                 "end": int(e),
                 "bridge_steps": int(pad + n_bridge),
                 "transform": np.round(T, 12).tolist(),
+                "held_correction": None if correction is None else np.round(correction, 12).tolist(),
             }
         )
         return ""
@@ -398,7 +475,12 @@ class Retargeter:
             st = arms[arm]
             ctrl = self.env.controllers[arm]
             if st.queue:
-                pose, grip, q, k, track = st.queue.pop(0)
+                pose, grip, q, k, track, held = st.queue.pop(0)
+                if held is not None:
+                    C = self._held_now(arm, held[0], held[1]) if held[1] is not None else None
+                    if C is not None:
+                        st.correction = C
+                    pose = held[2] @ st.correction
                 if track is not None:
                     pose = self._transform(track[0], None, 0, src_pose=track[1]) @ track[2]
                     if self.kin:
