@@ -1,7 +1,7 @@
 """Are counterfactuals causally right? Replay the source's actions of each phase from the counterfactual
 state at the phase's start and check that the phase's subtask is still achieved, for the inferred causal
 graphs and for a deliberately wrong spec (the grasp target declared independent while the arm reaches it).
-Tasks: stack_three and coffee (the quick run: stack_three only)."""
+Tasks: stack_three, coffee and three_piece_assembly (the quick run: stack_three only)."""
 
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ TASK_PHASES = {
     "stack_three": ({0: "grasp_green", 1: "stack_green", 2: "grasp_blue", 3: "stack_blue"}, "cube_green"),
     # Phase 2 (hand from the holder to the lid) ends without a signal; its replay runs on to the lid closing.
     "coffee": ({0: "grasp", 1: "insert", 2: "lid_closed"}, "coffee_pod"),
+    "three_piece_assembly": ({0: "grasp_1", 1: "insert_1", 2: "grasp_2", 3: "insert_2"}, "piece_1"),
 }
 
 
@@ -108,8 +109,8 @@ def main() -> None:
         "Each cell: the share of counterfactual episodes in which replaying the source's actions of the "
         "phase from the counterfactual state at its start still achieves the phase's subtask. 'source' "
         "resamples nothing (every entity declared dependent): the replay of the recorded demo itself. "
-        "The wrong spec declares "
-        "the arm's phase-0 target (stack_three: cube_green; coffee: coffee_pod) independent in phase 0.\n\n"
+        "The wrong spec declares the arm's phase-0 target (stack_three: cube_green; coffee: coffee_pod; "
+        "three_piece_assembly: piece_1) independent in phase 0.\n\n"
         + table(["task", "phase", "subtask", "source", "inferred graphs", "wrong spec (phase 0)"], rows)
         + "\n\nTarget: the inferred graphs keep >= 90 % of the source rate; the wrong spec is caught in "
         "phase 0."

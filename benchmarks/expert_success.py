@@ -25,8 +25,11 @@ def main() -> None:
     args = parser.parse_args()
     n = 5 if args.quick else 50
     rows, results = [], {}
-    for name in sorted(TASKS):
-        env = TaskEnv(make_task(name))
+    # Every task at its default placement, and the tasks with MimicGen-style ranges at the wider D1 too.
+    runs = [(name, {}) for name in sorted(TASKS)]
+    runs += [(name, {"placement": "D1"}) for name in sorted(TASKS) if "placement" in make_task(name).config()]
+    for name, config in runs:
+        env = TaskEnv(make_task(name, **config))
         wins, lengths, failed = 0, [], []
         start = time.perf_counter()
         for i in range(n):
@@ -37,10 +40,11 @@ def main() -> None:
                 failed.append(i)
         elapsed = time.perf_counter() - start
         rate = wins / n
-        results[f"expert_success_{name}"] = rate
+        label = name + "".join(f" ({k} {v})" for k, v in config.items())
+        results[f"expert_success_{name}" + "".join(f"_{v.lower()}" for v in config.values())] = rate
         rows.append(
             [
-                name,
+                label,
                 f"{wins}/{n}",
                 f"{100 * rate:.0f}%",
                 f"{np.mean(lengths):.0f}",
@@ -53,7 +57,7 @@ def main() -> None:
         f"Initial states drawn from each task's placement ranges with seeds ({args.seed}, i), i < {n}; "
         "an attempt succeeds when the task's success check holds at the end of the episode.\n\n"
         + table(["task", "successes", "rate", "mean steps", "s per attempt", "failed indices"], rows)
-        + "\n\nTarget: >= 95 % per task."
+        + "\n\nTarget: >= 95 % per task at its default placement (D1 rows: the wider ranges, no target)."
     )
     report("expert_success", "Scripted expert success", body, results, args.quick)
 

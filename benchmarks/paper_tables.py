@@ -137,6 +137,10 @@ TABLES: dict[str, dict] = {
         },
     },
 }
+# The main table on the paper's other two tasks (colour is not causal there: the full row jitters colour).
+for _task in ("coffee", "three_piece_assembly"):
+    TABLES[f"main_{_task}"] = {**TABLES["main"], "task": _task, "rows": dict(TABLES["main"]["rows"])}
+TABLES["scaling_coffee"] = {**TABLES["scaling"], "task": "coffee", "rows": dict(TABLES["scaling"]["rows"])}
 # The main table's rows for a low-dim policy (proprio and object poses, no cameras, so no visual rows):
 # at CPU scale the image policy barely grasps in 3,000 steps, the low-dim one learns the subtasks.
 TABLES["main_lowdim"] = {
@@ -177,6 +181,20 @@ PAPER = {
         "rocoda_wo_visual_causal": 58.7,
         "rocoda_wo_visual": 69.3,
         "rocoda_full": 71.3,
+    },
+    "main_coffee": {
+        "vanilla": 0.0,
+        "mimicgen": 44.3,
+        "rocoda_wo_visual_causal": 45.0,
+        "rocoda_wo_visual": 47.0,
+        "rocoda_full": 49.3,
+    },
+    "main_three_piece_assembly": {
+        "vanilla": 0.33,
+        "mimicgen": 9.3,
+        "rocoda_wo_visual_causal": 11.3,
+        "rocoda_wo_visual": 13.7,
+        "rocoda_full": 15.7,
     },
     "generalization": {
         "vanilla": (76.3, 64.0, 22.3),

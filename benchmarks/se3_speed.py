@@ -38,14 +38,16 @@ def bare_physics_seconds(model: mujoco.MjModel, states: np.ndarray, substeps: in
     return (time.perf_counter() - start) * steps / len(states)
 
 
-def timed_trials(r, attempts: int) -> tuple[list, float, float]:
+def timed_trials(r, attempts: int, demos) -> tuple[list, float, float]:
     """Trials (0, i) for i < attempts of a Retargeter: the trials, their time, and the bare mj_step time of
     the same number of control steps (from the successful trials' recorded states)."""
     start = time.perf_counter()
     trials = [r.attempt(0, i) for i in range(attempts)]
     elapsed = time.perf_counter() - start
     steps = sum(t.steps for t in trials)
-    recorded = np.concatenate([t.episode.states for t in trials if t.success])
+    kept = [t.episode.states for t in trials if t.success]
+    # With no success, the source demos' states stand in (the same scene, the same kinds of contact).
+    recorded = np.concatenate(kept or [np.asarray(ep.states) for ep in demos])
     return trials, elapsed, bare_physics_seconds(r.env.model, recorded, r.env.substeps, steps)
 
 
@@ -72,7 +74,7 @@ def main() -> None:
         label = name + "".join(f" ({k} {v})" for k, v in extra.items())
         suffix = "_noise0" if extra else ""
         r = se3.retargeter(demos)
-        trials, elapsed, bare = timed_trials(r, attempts)
+        trials, elapsed, bare = timed_trials(r, attempts, demos)
         steps = sum(t.steps for t in trials)
         wins = sum(t.success for t in trials)
         causes = Counter(t.cause for t in trials if not t.success)

@@ -24,8 +24,8 @@ SHOTS = [
     ("stack_three", {}, (0,), "agentview", None),
     ("stack_three", {}, (2,), "agentview", None),
     ("pick_place", {"num_distractors": 5}, (0,), "agentview", None),
-    ("transport", {}, (1, 2), "agentview", None),
-    ("transport", {}, (1, 2), "agentview", (0.5, 0.45, 0.8, 0.75)),  # zoom on the cube in bin_front
+    ("transport_handover", {}, (1, 2), "agentview", None),
+    ("transport_handover", {}, (1, 2), "agentview", (0.5, 0.45, 0.8, 0.75)),  # zoom on the cube in bin_front
 ]
 
 

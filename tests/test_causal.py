@@ -85,8 +85,21 @@ def test_pick_place_partitions_with_distractors():
     assert set(g.resampleable([(2,)])) == {P({d}) for d in distractors} | {P({"tomato_sauce"})}
 
 
-def test_transport_joint_graph_of_two_arms():
+def test_paper_transport_partitions_of_two_arms():
     demos, _ = collect_expert_demos("transport", 5, seed=3, cameras=())
+    g = CausalResample().prepare(demos).graphs
+    # robot0 lifting the lid off while robot1 takes the cube: the hammer under the lid is free.
+    assert set(g.partitions((0, 0))) == {P({"robot0", "lid"}), P({"robot1", "cube"}), P({"hammer"})}
+    assert g.resampleable([(0, 0)]) == [P({"hammer"})]
+    # robot0 at the hammer, robot1 still on the cube: the lid set down on the table is free.
+    assert g.resampleable([(2, 1)]) == [P({"lid"})]
+    # The handover joins both arms and the hammer; the placed cube and the lid are free.
+    assert P({"robot0", "robot1", "hammer"}) in g.partitions((3, 3))
+    assert set(g.resampleable([(3, 3)])) == {P({"cube"}), P({"lid"})}
+
+
+def test_transport_joint_graph_of_two_arms():
+    demos, _ = collect_expert_demos("transport_handover", 5, seed=3, cameras=())
     cr = CausalResample().prepare(demos)
     g = cr.graphs
     assert cr.phase_table.counts == {"robot0": 3, "robot1": 5}

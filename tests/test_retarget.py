@@ -172,7 +172,7 @@ def test_generated_demos_are_sources_again(stack, tmp_path):
 
 
 def test_two_arms_share_one_transform_in_the_handover():
-    demos, _ = collect_expert_demos("transport", 6, seed=0, cameras=())
+    demos, _ = collect_expert_demos("transport_handover", 6, seed=0, cameras=())
     out, report = SE3Retarget(2).generate(demos, seed=0)
     assert len(out) == 2 and report.successes == 2
     for ep in out:

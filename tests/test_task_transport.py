@@ -1,4 +1,6 @@
-"""The `transport` task in real MuJoCo: its expert, its two-arm action layout and the handover's contacts."""
+"""The two-arm tasks in real MuJoCo: `transport` (the paper's: a lidded start bin, a back bin) and
+`transport_handover` (without them): their experts, the two-arm action layout, the handover's contacts,
+and, for `transport`, the lid coming off before the hammer comes out (judged from the raw state)."""
 
 from __future__ import annotations
 
@@ -7,20 +9,37 @@ import pytest
 
 import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 from rocoda_torch.sim.controller import POS_SCALE
+from rocoda_torch.sim.mjcf import TABLE_TOP
 from rocoda_torch.sim.record import record_expert
 from rocoda_torch.sim.task_env import TaskEnv
-from rocoda_torch.sim.tasks.transport import Transport
+from rocoda_torch.sim.tasks import make_task
+from rocoda_torch.sim.tasks.transport import START_CENTRE, START_HEIGHT, START_INNER
+from rocoda_torch.sim.tasks.transport_handover import BINS
 
 SEEDS = (0, 1, 2)  # attempt indices of run seed 0
 
 
-@pytest.fixture(scope="module")
-def env() -> TaskEnv:
-    return TaskEnv(Transport())
+@pytest.fixture(scope="module", params=["transport", "transport_handover"])
+def env(request) -> TaskEnv:
+    return TaskEnv(make_task(request.param))
 
 
 @pytest.fixture(scope="module")
 def runs(env):
+    return record_runs(env)
+
+
+@pytest.fixture(scope="module")
+def paper_env() -> TaskEnv:
+    return TaskEnv(make_task("transport"))
+
+
+@pytest.fixture(scope="module")
+def paper_runs(paper_env):
+    return record_runs(paper_env)
+
+
+def record_runs(env):
     """Per seed: the expert attempt and, at every recorded state (and the final one), the contacts and
     signals that the tests below read."""
     out = {}
@@ -40,6 +59,7 @@ def runs(env):
                 }
             )
         out[index] = (att, {k: np.array([r[k] for r in rows]) for k in rows[0]})
+    out["horizon"] = env.task.horizon
     return out
 
 
@@ -54,15 +74,30 @@ def test_expert_succeeds(runs, index):
     att, _ = runs[index]
     assert att.success, att.timed_out
     assert not att.timed_out
-    assert len(att.episode) < Transport.horizon
+    assert len(att.episode) < env_horizon(runs)
+
+
+def env_horizon(runs) -> int:
+    return runs["horizon"]
 
 
 def test_task_declares_two_arms_and_its_fixtures(env):
     task = env.task
     assert task.arms == {"robot0": "robot0_", "robot1": "robot1_"}
-    assert set(task.fixtures) == {"table", "bin_front", "target_bin"}
     assert set(task.cameras) <= set(env.scene.cameras)
-    assert task.signal_names() == ("grasp_hammer", "grasp_cube", "place_cube", "grasp_hammer_r1")
+    if task.name == "transport":
+        assert set(task.fixtures) == {"table", "start_bin", "bin_back", "bin_front", "target_bin"}
+        assert task.signal_names() == (
+            "grasp_lid",
+            "lid_off",
+            "grasp_hammer",
+            "grasp_cube",
+            "place_cube",
+            "grasp_hammer_r1",
+        )
+    else:
+        assert set(task.fixtures) == {"table", "bin_front", "target_bin"}
+        assert task.signal_names() == ("grasp_hammer", "grasp_cube", "place_cube", "grasp_hammer_r1")
 
 
 def test_each_half_of_the_action_drives_its_own_arm(env):
@@ -105,3 +140,34 @@ def test_signals_turn_on_in_task_order(runs, index):
     assert first_on(tr["grasp_cube"]) < first_on(tr["place_cube"]) < r1_grasp
     assert r1_grasp <= first_on(tr["handover_done"]) < first_on(tr["place_hammer"])
     assert tr["place_hammer"][-1] and tr["place_cube"][-1]
+
+
+def _qpos_position(env, state, body):
+    m = env.model
+    j = m.body_jntadr[m.body(body).id]
+    a = int(m.jnt_qposadr[j])
+    return state[1 + a : 1 + a + 3]
+
+
+@pytest.mark.parametrize("index", SEEDS)
+def test_paper_transport_lid_comes_off_first_and_everything_ends_in_its_bin(paper_env, paper_runs, index):
+    env = paper_env
+    att, tr = paper_runs[index]
+    states = att.episode.states
+    lid = np.array([_qpos_position(env, s, "lid") for s in states])
+    hammer = np.array([_qpos_position(env, s, "hammer") for s in states])
+    # The lid starts on the start bin's walls, over the hammer.
+    assert abs(lid[0, 2] - (TABLE_TOP + START_HEIGHT)) < 0.01
+    assert np.all(np.abs(hammer[0, :2] - START_CENTRE) < START_INNER)
+    # The hammer rises above the bin's walls only after the lid has come off and lies on the table.
+    lid_down = np.flatnonzero(
+        (np.abs(lid[:, 1] - START_CENTRE[1]) > START_INNER[1]) & (lid[:, 2] < TABLE_TOP + 0.02)
+    )
+    hammer_out = np.flatnonzero(hammer[:, 2] > TABLE_TOP + START_HEIGHT + 0.02)
+    assert len(lid_down) and len(hammer_out) and lid_down[0] < hammer_out[0]
+    assert first_on(tr["lid_off"]) < first_on(tr["grasp_hammer"])
+    # At the end: the cube in bin_front, the hammer in target_bin (centres within the inner walls).
+    cube = _qpos_position(env, states[-1], "cube")
+    for pos, name in ((cube, "bin_front"), (hammer[-1], "target_bin")):
+        (cx, cy), (ix, iy) = BINS[name]
+        assert abs(pos[0] - cx) < ix and abs(pos[1] - cy) < iy, name

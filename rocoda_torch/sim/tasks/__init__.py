@@ -8,11 +8,13 @@ from .pick_place import PickPlace
 from .stack_three import StackThree
 from .three_piece_assembly import ThreePieceAssembly
 from .transport import Transport
+from .transport_handover import TransportHandover
 
 TASKS: dict[str, type[Task]] = {
     "stack_three": StackThree,
     "pick_place": PickPlace,
     "transport": Transport,
+    "transport_handover": TransportHandover,
     "coffee": Coffee,
     "three_piece_assembly": ThreePieceAssembly,
 }

@@ -210,6 +210,7 @@ class Coffee(Task):
             carry_z=TABLE_TOP + OPEN_LID_TOP + 0.09,  # over the open lid's edge, whichever way it comes
             set_down=0.012,
             align_tol=0.002,
+            level_carry=True,
             retreat=0.05,
         )
         steps += close_lid_steps(rng, style)

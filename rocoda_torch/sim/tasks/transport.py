@@ -1,8 +1,10 @@
-"""`transport`: a two-arm task with a handover (the paper's Transport, simplified).
+"""`transport`: the paper's Transport (robosuite's TwoArmTransport). robot0 lifts the lid off `start_bin`,
+sets it down on the table and picks up the hammer that lay under it; robot1 meanwhile moves the cube from
+`bin_back` into `bin_front`. Then the handover: robot1 grasps the hammer's free end, robot0 lets go and
+retracts, and robot1 puts the hammer in `target_bin`.
 
-robot0 picks a hammer up by its handle end and lifts it to the middle of the table while robot1, on the
-other side, puts a cube into `bin_front`. The arms only interact at the handover: robot1 grasps the hammer's
-free end, robot0 lets go and retracts, and robot1 carries the hammer into `target_bin`.
+The arms, the hammer, the handover and robot1's bins are those of `transport_handover`; this task adds the
+lidded start bin and the back bin the cube starts in.
 """
 
 from __future__ import annotations
@@ -11,24 +13,31 @@ import math
 
 import numpy as np
 
-from ..expert import (
-    CLOSE,
-    OPEN,
-    ArmProgram,
-    Do,
-    Expert,
-    Hold,
-    MoveTo,
-    WaitUntil,
-    gripper_yaw,
-    nearest_symmetric_yaw,
-    top_down,
-)
-from ..mjcf import TABLE_TOP, box_object_xml, camera_xml, fmt, world_xml
+from ..expert import CLOSE, OPEN, ArmProgram, Do, Expert, Hold, MoveTo, top_down
+from ..mjcf import TABLE_TOP, box_object_xml, fmt, world_xml
 from ..scene import Scene
 from .base import Placement, Subtask, Task
+from .transport_handover import (
+    BASE_X,
+    BIN_FLOOR,
+    BIN_RGBA,
+    BINS,
+    CUBE_HALF,
+    GIVER,
+    HANDLE_HALF,
+    HEAD_HALF,
+    TABLE_HALF,
+    TAKER,
+    TransportHandover,
+    agentview_xml,
+    bin_xml,
+    cube_steps,
+    giver_steps,
+    hammer_xml,
+    inside_bin,
+    taker_handover_steps,
+)
 from .vocabulary import (
-    carry_pose,
     fingers_on,
     grasp_in_object,
     grasp_pose,
@@ -37,83 +46,78 @@ from .vocabulary import (
     raised,
     resting,
     touched_by_arm,
+    yaw_of,
 )
 
-GIVER, TAKER = "robot0", "robot1"
-BASE_X = 0.65  # the arms' bases sit at x = -BASE_X and +BASE_X, facing each other
-TABLE_HALF = (0.8, 0.45)
+# The lidded bin the hammer starts in, on robot0's side: deep enough that the lid clears the hammer's head,
+# wide enough across that the hand (long across its fingers) fits between its walls.
+START_BIN = "start_bin"
+START_CENTRE, START_INNER = (-0.25, 0.0), (0.15, 0.1)
+START_WALL, START_HEIGHT = 0.006, 0.065
+START_RGBA = (0.6, 0.45, 0.25, 1)
+# The lid: a plate resting on the start bin's walls, with a handle on top.
+LID_PLATE = (START_INNER[0] + 2 * START_WALL + 0.004, START_INNER[1] + 2 * START_WALL + 0.004, 0.005)
+LID_HANDLE = (0.03, 0.012, 0.014)
+LID_MASS = 0.15
+LID_RGBA = (0.45, 0.3, 0.15, 1)
+LID_SPOT = (-0.25, -0.29)  # where robot0 sets the lid down, beside the bin
+# The bin the cube starts in, on robot1's side.
+# Wide enough that the open fingers clear its walls wherever the cube sits in it.
+BACK_BIN, BACK_CENTRE, BACK_INNER = "bin_back", (0.3, 0.0), (0.1, 0.1)
+BACK_RGBA = (0.7, 0.35, 0.35, 1)
+REST_IN_BIN = TABLE_TOP + 2 * BIN_FLOOR  # the top of a bin's floor
 
-CUBE_HALF = 0.02
-HANDLE_HALF = (0.1, 0.013, 0.013)  # the hammer's body frame is the handle's centre, its x axis the handle
-HEAD_HALF = (0.02, 0.018, 0.024)
-HEAD_X = 0.1  # the head sits over the handle's +x end, its bottom flush with the handle's
-HANDLE_MASS, HEAD_MASS = 0.1, 0.05
 
-BIN_FLOOR = 0.005  # half thickness of a bin's floor plate
-BIN_WALL = 0.006  # half thickness of a wall
-BIN_WALL_HEIGHT = 0.03
-BINS = {  # name: (centre on the table, inner half size)
-    "bin_front": ((0.3, -0.24), (0.07, 0.07)),
-    "target_bin": ((0.22, 0.24), (0.16, 0.075)),
-}
-BIN_RGBA = {"bin_front": (0.25, 0.45, 0.7, 1), "target_bin": (0.35, 0.6, 0.35, 1)}
-
-
-# ---- model -----------------------------------------------------------------------------------------
-def hammer_xml() -> str:
-    head_pos = (HEAD_X, 0.0, HEAD_HALF[2] - HANDLE_HALF[2])
-    return (
-        '<body name="hammer" pos="0 0 1"><freejoint name="hammer_joint"/>'
-        f'<geom name="hammer_handle" type="box" size="{fmt(HANDLE_HALF)}" rgba="0.55 0.35 0.2 1" '
-        f'mass="{HANDLE_MASS}" class="rocoda_object"/>'
-        f'<geom name="hammer_head" type="box" size="{fmt(HEAD_HALF)}" pos="{fmt(head_pos)}" '
-        f'rgba="0.4 0.4 0.45 1" mass="{HEAD_MASS}" class="rocoda_object"/>'
-        "</body>"
+def lid_xml() -> str:
+    plate = f'<geom name="lid_plate" type="box" size="{fmt(LID_PLATE)}" rgba="{fmt(LID_RGBA)}" '
+    plate += f'mass="{LID_MASS * 0.8:.4g}" class="rocoda_object"/>'
+    handle_z = LID_PLATE[2] + LID_HANDLE[2]
+    handle = (
+        f'<geom name="lid_handle" type="box" size="{fmt(LID_HANDLE)}" pos="0 0 {handle_z:.4g}" '
+        f'rgba="0.3 0.2 0.1 1" mass="{LID_MASS * 0.2:.4g}" class="rocoda_object"/>'
     )
+    return f'<body name="lid" pos="0 0 1"><freejoint name="lid_joint"/>{plate}{handle}</body>'
 
 
-def bin_xml(name: str, centre, inner_half, rgba) -> str:
-    """A static open box on the table: a floor plate and four low walls around `inner_half`."""
+def start_bin_xml() -> str:
     geoms = open_box_geoms(
-        name,
-        inner_half,
+        START_BIN,
+        START_INNER,
         floor=BIN_FLOOR,
-        wall=BIN_WALL,
-        height=BIN_WALL_HEIGHT,
-        rgba=rgba,
+        wall=START_WALL,
+        height=START_HEIGHT,
+        rgba=START_RGBA,
         walls_on_floor=False,
     )
-    return f'<body name="{name}" pos="{fmt((centre[0], centre[1], TABLE_TOP))}">{geoms}</body>'
+    return f'<body name="{START_BIN}" pos="{fmt((*START_CENTRE, TABLE_TOP))}">{geoms}</body>'
 
 
-def agentview_xml() -> str:
-    # From the front edge of the long table, high enough to see both arms and all bins.
-    return camera_xml("agentview", (0.0, -1.45, 2.0), (0.0, 0.05, 0.92), fovy=58)
+def lid_on_bin_pose() -> tuple[np.ndarray, np.ndarray]:
+    pos = np.array([*START_CENTRE, TABLE_TOP + START_HEIGHT + LID_PLATE[2]])
+    return pos, np.array([1.0, 0.0, 0.0, 0.0])
 
 
-# ---- state tests -----------------------------------------------------------------------------------
-def inside_bin(scene: Scene, obj: str, bin_name: str) -> bool:
-    """The object's centre lies within the bin's inner walls, below their top, and it touches the bin."""
-    (cx, cy), (ix, iy) = BINS[bin_name]
-    pos, _ = scene.object_pose(obj)
-    within = abs(pos[0] - cx) < ix and abs(pos[1] - cy) < iy
-    low = pos[2] < TABLE_TOP + BIN_WALL_HEIGHT + 0.01
-    return bool(within and low and scene.in_contact(obj, bin_name))
+def lid_off(scene: Scene) -> bool:
+    """The lid rests on the table clear of the start bin, and no arm holds it."""
+    pos, _ = scene.object_pose("lid")
+    clear = abs(pos[1] - START_CENTRE[1]) > START_INNER[1] + LID_PLATE[1]
+    on_table = abs(pos[2] - (TABLE_TOP + LID_PLATE[2])) < 0.01
+    return bool(clear and on_table and resting(scene, "lid") and not touched_by_arm(scene, "lid"))
 
 
-# ---- the task --------------------------------------------------------------------------------------
 class Transport(Task):
     name = "transport"
     arms = {GIVER: "robot0_", TAKER: "robot1_"}
-    objects = ("hammer", "cube")
-    fixtures = ("table", "bin_front", "target_bin")
+    objects = ("hammer", "cube", "lid")
+    fixtures = ("table", START_BIN, BACK_BIN, "bin_front", "target_bin")
     cameras = ("agentview", "robot0_eye_in_hand", "robot1_eye_in_hand")
-    horizon = 350
-    symmetries = {"cube": "cube"}
+    horizon = 600
+    symmetries = {"cube": "cube", "lid": 2}
     success_signals = ("place_cube", "place_hammer")
     subtasks = (
+        Subtask(GIVER, "grasp_lid", "lid"),
+        Subtask(GIVER, "lid_off", None),  # the lid goes to a spot on the table: the world's frame
         Subtask(GIVER, "grasp_hammer", "hammer"),
-        # The giver carries the hammer to a meeting point in the world, so its part is not moved with it.
         Subtask(GIVER, None, None, sync="handover"),
         Subtask(TAKER, "grasp_cube", "cube"),
         Subtask(TAKER, "place_cube", "bin_front"),
@@ -122,8 +126,9 @@ class Transport(Task):
     )
 
     def build_xml(self) -> str:
-        bodies = hammer_xml() + box_object_xml("cube", (CUBE_HALF,) * 3, (0.85, 0.15, 0.1, 1))
+        bodies = hammer_xml() + box_object_xml("cube", (CUBE_HALF,) * 3, (0.85, 0.15, 0.1, 1)) + lid_xml()
         bodies += "".join(bin_xml(n, c, h, BIN_RGBA[n]) for n, (c, h) in BINS.items())
+        bodies += start_bin_xml() + bin_xml(BACK_BIN, BACK_CENTRE, BACK_INNER, BACK_RGBA)
         return world_xml(
             self.name,
             arms=[
@@ -136,174 +141,88 @@ class Transport(Task):
         )
 
     def placements(self) -> dict[str, Placement]:
-        # The hammer points roughly from robot0 to robot1, so robot1 can reach its head end at the handover.
+        # The hammer lies in the start bin pointing roughly at robot1; the cube sits in the back bin.
+        sx, sy = START_CENTRE
+        bx, by = BACK_CENTRE
         return {
             "hammer": Placement(
-                x=(-0.22, -0.14), y=(-0.12, 0.12), yaw=(-0.4, 0.4), z=HANDLE_HALF[2], radius=0.12
+                x=(sx - 0.02, sx + 0.0),
+                y=(sy - 0.03, sy + 0.03),
+                yaw=(-0.25, 0.25),
+                z=2 * BIN_FLOOR + HANDLE_HALF[2],
+                radius=0.0,
             ),
-            "cube": Placement(x=(0.22, 0.34), y=(-0.08, 0.08), z=CUBE_HALF, radius=0.03),
+            "cube": Placement(
+                x=(bx - 0.02, bx + 0.02), y=(by - 0.02, by + 0.02), z=2 * BIN_FLOOR + CUBE_HALF, radius=0.0
+            ),
         }
+
+    def place_objects(self, scene: Scene, rng: np.random.Generator, max_tries: int = 1000) -> None:
+        super().place_objects(scene, rng, max_tries)
+        scene.set_object_pose("lid", *lid_on_bin_pose())
 
     def signals(self, scene: Scene) -> dict[str, bool]:
-        r1_on_hammer = fingers_on(scene, TAKER, "hammer")
-        return {
-            "grasp_hammer": fingers_on(scene, GIVER, "hammer") and lifted(scene, "hammer", HANDLE_HALF[2]),
-            "grasp_cube": fingers_on(scene, TAKER, "cube") and lifted(scene, "cube", CUBE_HALF),
-            "place_cube": self._cube_placed(scene),
-            "grasp_hammer_r1": r1_on_hammer,
-            "handover_done": r1_on_hammer and not scene.in_contact(GIVER, "hammer"),
-            "place_hammer": self._hammer_placed(scene),
-        }
+        out = TransportHandover().signals(scene)
+        out["grasp_lid"] = fingers_on(scene, GIVER, "lid") and lifted(
+            scene, "lid", START_HEIGHT + LID_PLATE[2], lift=0.01
+        )
+        out["lid_off"] = lid_off(scene)
+        # The hammer and the cube start in bins: lifted means off the bin's floor.
+        out["grasp_hammer"] = fingers_on(scene, GIVER, "hammer") and lifted(
+            scene, "hammer", 2 * BIN_FLOOR + HANDLE_HALF[2]
+        )
+        out["grasp_cube"] = fingers_on(scene, TAKER, "cube") and lifted(
+            scene, "cube", 2 * BIN_FLOOR + CUBE_HALF
+        )
+        return out
 
     def success(self, scene: Scene) -> bool:
-        return self._cube_placed(scene) and self._hammer_placed(scene)
-
-    @staticmethod
-    def _cube_placed(scene: Scene) -> bool:
-        return (
-            inside_bin(scene, "cube", "bin_front")
-            and resting(scene, "cube")
-            and not scene.in_contact(TAKER, "cube")
-        )
-
-    @staticmethod
-    def _hammer_placed(scene: Scene) -> bool:
-        return (
-            inside_bin(scene, "hammer", "target_bin")
-            and resting(scene, "hammer")
-            and not touched_by_arm(scene, "hammer")
-        )
+        return TransportHandover().success(scene)
 
     def make_expert(self, env, rng: np.random.Generator) -> Expert:
         flags: dict[str, bool] = {}
-        giver = giver_steps(rng, flags)
+        giver = lid_steps(rng) + giver_steps(rng, flags)
         taker = cube_steps(rng) + taker_handover_steps(rng, flags)
         return Expert({GIVER: ArmProgram(GIVER, giver), TAKER: ArmProgram(TAKER, taker)})
 
 
-# ---- the expert ------------------------------------------------------------------------------------
-# The two programs share `flags`: each arm announces what it has done (at the handover, closed on the
-# hammer, clear of it) and the other waits on that, as two teleoperators would call out to each other.
-def giver_steps(rng: np.random.Generator, flags: dict[str, bool]) -> list:
-    """robot0: grasp the hammer's handle end, lift it to the handover pose, hold until robot1 has closed on
-    it, then open and retract."""
+def lid_steps(rng: np.random.Generator) -> list:
+    """robot0: grasp the lid's handle, lift the lid off the bin, set it down on the table beside it."""
     speed = rng.uniform(0.014, 0.022)
     approach = rng.uniform(0.06, 0.1)
-    grip = (-rng.uniform(0.05, 0.08), 0.0, rng.uniform(0.0, 0.005))  # grasp point in the hammer's frame
-    lift = rng.uniform(0.09, 0.13)
-    centre = np.array(
-        [rng.uniform(-0.03, 0.02), rng.uniform(-0.05, 0.05), TABLE_TOP + rng.uniform(0.17, 0.23)]
-    )
-    yaw = rng.uniform(-0.15, 0.15)
+    grip = (rng.uniform(-0.01, 0.01), 0.0, LID_PLATE[2] + LID_HANDLE[2] + rng.uniform(-0.002, 0.004))
+    spot = np.array([LID_SPOT[0] + rng.uniform(-0.02, 0.02), LID_SPOT[1] + rng.uniform(-0.01, 0.01)])
+    lift = TABLE_TOP + START_HEIGHT + rng.uniform(0.14, 0.18)
     held: dict[str, np.ndarray] = {}
 
     def remember(env):
-        held["grip"], held["rel_yaw"] = grasp_in_object(env, GIVER, "hammer")
+        held["grip"], held["rel_yaw"] = grasp_in_object(env, GIVER, "lid")
 
-    def handover_pose(env):
-        return carry_pose(env, GIVER, centre, yaw, held["grip"], held["rel_yaw"])
+    def over_spot(env, clearance):
+        T = env.scene.object_pose_matrix("lid")
+        centre = np.array([*spot, TABLE_TOP + LID_PLATE[2] + clearance])
+        # The lid keeps its heading: the hand carries it without turning.
+        yaw = yaw_of(T[:3, :3])
+        c, s = math.cos(yaw), math.sin(yaw)
+        point = centre + np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ held["grip"]
+        return top_down(point, yaw + held["rel_yaw"])
 
-    def rest_pose(env):
-        return top_down((-BASE_X + 0.3, 0.0, TABLE_TOP + 0.35), 0.0)
-
-    return [
-        MoveTo(lambda env: grasp_pose(env, GIVER, "hammer", grip, approach), OPEN, speed=speed),
-        MoveTo(lambda env: grasp_pose(env, GIVER, "hammer", grip, 0.0), OPEN, speed=0.01, tol=0.004),
-        Hold(CLOSE, 8),
-        Do(remember),
-        MoveTo(lambda env: raised(env, GIVER, lift), CLOSE, speed=speed),
-        MoveTo(handover_pose, CLOSE, speed=speed, tol=0.004),
-        Hold(CLOSE, 4),  # let the hammer stop swinging before robot1 comes for it
-        Do(lambda env: flags.update(at_handover=True)),
-        WaitUntil(lambda env: flags.get("taker_closed", False), CLOSE, max_steps=400),
-        Hold(OPEN, 6),
-        MoveTo(lambda env: raised(env, GIVER, 0.06), OPEN, speed=speed),
-        Do(lambda env: flags.update(giver_clear=True)),
-        MoveTo(rest_pose, OPEN, speed=speed),
-    ]
-
-
-def cube_steps(rng: np.random.Generator) -> list:
-    """robot1: pick the cube and set it down in bin_front."""
-    speed = rng.uniform(0.014, 0.022)
-    approach = rng.uniform(0.07, 0.11)
-    grip = (0.0, 0.0, rng.uniform(-0.004, 0.004))
-    carry = rng.uniform(0.14, 0.2)
-    (bx, by), _ = BINS["bin_front"]
-    spot = np.array([bx + rng.uniform(-0.01, 0.01), by + rng.uniform(-0.01, 0.01), TABLE_TOP + 2 * BIN_FLOOR])
-    held: dict[str, np.ndarray] = {}
-
-    def remember(env):
-        held["grip"], held["rel_yaw"] = grasp_in_object(env, TAKER, "cube")
-
-    def over_bin(env, clearance):
-        centre = spot + np.array([0.0, 0.0, CUBE_HALF + clearance])
-        # A cube looks the same every 90 degrees: set it down at whichever of those the wrist is nearest.
-        current = gripper_yaw(env.controllers[TAKER].eef_pose())
-        yaw = nearest_symmetric_yaw(0.0, current - held["rel_yaw"])
-        return carry_pose(env, TAKER, centre, yaw, held["grip"], held["rel_yaw"])
-
-    def at_carry_height(env):
-        T = env.controllers[TAKER].eef_pose().copy()
-        T[2, 3] = TABLE_TOP + carry
+    def lifted_pose(env):
+        T = env.controllers[GIVER].eef_pose().copy()
+        T[2, 3] = lift
         return T
 
     return [
-        MoveTo(
-            lambda env: grasp_pose(env, TAKER, "cube", grip, approach, period=math.pi / 2), OPEN, speed=speed
-        ),
-        MoveTo(
-            lambda env: grasp_pose(env, TAKER, "cube", grip, 0.0, period=math.pi / 2),
-            OPEN,
-            speed=0.01,
-            tol=0.004,
-        ),
+        MoveTo(lambda env: grasp_pose(env, GIVER, "lid", grip, approach), OPEN, speed=speed),
+        MoveTo(lambda env: grasp_pose(env, GIVER, "lid", grip, 0.0), OPEN, speed=0.01, tol=0.004),
         Hold(CLOSE, 8),
         Do(remember),
-        MoveTo(at_carry_height, CLOSE, speed=speed),
-        MoveTo(lambda env: over_bin(env, 0.05), CLOSE, speed=speed),
-        MoveTo(lambda env: over_bin(env, 0.004), CLOSE, speed=0.008, tol=0.003, max_steps=60),
+        MoveTo(lifted_pose, CLOSE, speed=speed * 0.8),
+        MoveTo(lambda env: over_spot(env, 0.05), CLOSE, speed=speed * 0.8),
+        MoveTo(lambda env: over_spot(env, 0.006), CLOSE, speed=0.008, tol=0.003, max_steps=60),
         Hold(OPEN, 6),
-        MoveTo(lambda env: raised(env, TAKER, 0.08), OPEN, speed=speed),
+        MoveTo(lambda env: raised(env, GIVER, 0.1), OPEN, speed=speed),
     ]
 
 
-def taker_handover_steps(rng: np.random.Generator, flags: dict[str, bool]) -> list:
-    """robot1: wait high above the middle, take the hammer's head end once robot0 holds it still, wait for
-    robot0 to let go, then carry the hammer into target_bin and release it."""
-    speed = rng.uniform(0.014, 0.022)
-    approach = rng.uniform(0.06, 0.1)
-    grip = (rng.uniform(0.03, 0.055), 0.0, rng.uniform(0.0, 0.004))
-    wait_at = (rng.uniform(0.2, 0.28), rng.uniform(-0.12, -0.04), TABLE_TOP + rng.uniform(0.34, 0.4))
-    (bx, by), _ = BINS["target_bin"]
-    spot = np.array(
-        [bx + rng.uniform(-0.015, 0.015), by + rng.uniform(-0.01, 0.01), TABLE_TOP + 2 * BIN_FLOOR]
-    )
-    yaw = rng.uniform(-0.1, 0.1)
-    held: dict[str, np.ndarray] = {}
-
-    def remember(env):
-        held["grip"], held["rel_yaw"] = grasp_in_object(env, TAKER, "hammer")
-        flags["taker_closed"] = True
-
-    def waiting_pose(env):
-        return top_down(wait_at, gripper_yaw(env.controllers[TAKER].eef_pose()))
-
-    def over_bin(env, clearance):
-        centre = spot + np.array([0.0, 0.0, HANDLE_HALF[2] + clearance])
-        return carry_pose(env, TAKER, centre, yaw, held["grip"], held["rel_yaw"])
-
-    return [
-        MoveTo(waiting_pose, OPEN, speed=speed),
-        WaitUntil(lambda env: flags.get("at_handover", False), OPEN, max_steps=400),
-        MoveTo(lambda env: grasp_pose(env, TAKER, "hammer", grip, approach), OPEN, speed=speed),
-        MoveTo(lambda env: grasp_pose(env, TAKER, "hammer", grip, 0.0), OPEN, speed=0.01, tol=0.004),
-        Hold(CLOSE, 8),
-        Do(remember),
-        WaitUntil(lambda env: flags.get("giver_clear", False), CLOSE, max_steps=100),
-        MoveTo(lambda env: raised(env, TAKER, 0.04), CLOSE, speed=speed),
-        MoveTo(lambda env: over_bin(env, 0.06), CLOSE, speed=speed),
-        MoveTo(lambda env: over_bin(env, 0.008), CLOSE, speed=0.008, tol=0.003, max_steps=60),
-        Hold(OPEN, 6),
-        MoveTo(lambda env: raised(env, TAKER, 0.1), OPEN, speed=speed),
-    ]
+__all__ = ["HEAD_HALF", "Transport", "inside_bin", "lid_off"]

@@ -200,6 +200,7 @@ def pick_and_place_steps(
     place_wrist_yaw: Callable[[object], float] | None = None,
     align_tol: float | None = None,
     preshape: float | None = None,
+    level_carry: bool = False,
 ) -> list:
     """Grasp `obj` from above at `grip_xy` (its frame) `style.grasp_dz` off its centre's height, lift it to
     `carry_z`, carry it over the pose `place(env)` gives for its centre, `clearance` above it, lower it to
@@ -209,7 +210,9 @@ def pick_and_place_steps(
     looks the same at every yaw (a cylinder), `grasp_wrist_yaw(env)` / `place_wrist_yaw(env)` fix the wrist's
     yaw (modulo pi) at the grasp / at the place instead (`place`'s yaw is then ignored): the hand is long
     across its closing axis, and these keep it clear of what stands near. `preshape`: the object's half
-    width across the fingers, to close them to just outside it before the grasp (see `preshape_command`)."""
+    width across the fingers, to close them to just outside it before the grasp (see `preshape_command`).
+    `level_carry`: carry over the place at `carry_z` and only then go down (clear of anything standing
+    beside the place, such as an open lid), instead of heading straight for the hover point."""
     yaw_period = period if yaw_period is None else yaw_period
     grip = (grip_xy[0], grip_xy[1], style.grasp_dz)
     held: dict[str, object] = {}
@@ -242,6 +245,14 @@ def pick_and_place_steps(
 
         return goal
 
+    def at_carry_height(goal):
+        def level(env):
+            T = goal(env).copy()
+            T[2, 3] = carry_z
+            return T
+
+        return level
+
     steps = [
         MoveTo(grasp_at(style.approach), OPEN, speed=style.speed),
         MoveTo(grasp_at(0.0), OPEN, speed=0.01, tol=0.004),
@@ -249,6 +260,7 @@ def pick_and_place_steps(
         Hold(CLOSE, 8),
         Do(remember),
         MoveTo(lambda env: at_height(env, arm, carry_z), CLOSE, speed=style.speed),
+        *([MoveTo(at_carry_height(over_place(clearance)), CLOSE, speed=style.speed)] if level_carry else []),
         MoveTo(over_place(clearance), CLOSE, speed=style.speed),
     ]
     if align_tol is not None:
