@@ -35,6 +35,7 @@ from .transport_handover import (
     giver_steps,
     hammer_xml,
     inside_bin,
+    remember_ready_yaw,
     taker_handover_steps,
 )
 from .vocabulary import (
@@ -125,6 +126,14 @@ class Transport(Task):
         Subtask(TAKER, None, "target_bin"),
     )
 
+    def __init__(self, placement: str = "D0") -> None:
+        if placement not in ("D0", "D1"):
+            raise ValueError(f"placement must be 'D0' or 'D1', got {placement!r}")
+        self.placement = placement
+
+    def config(self) -> dict:
+        return {"placement": self.placement}
+
     def build_xml(self) -> str:
         bodies = hammer_xml() + box_object_xml("cube", (CUBE_HALF,) * 3, (0.85, 0.15, 0.1, 1)) + lid_xml()
         bodies += "".join(bin_xml(n, c, h, BIN_RGBA[n]) for n, (c, h) in BINS.items())
@@ -142,18 +151,21 @@ class Transport(Task):
 
     def placements(self) -> dict[str, Placement]:
         # The hammer lies in the start bin pointing roughly at robot1; the cube sits in the back bin.
+        # D1 (a config option) turns the hammer further and spreads both wider within their bins.
         sx, sy = START_CENTRE
         bx, by = BACK_CENTRE
+        wide = self.placement == "D1"
+        spread, turn, cube = (0.035, 0.4, 0.035) if wide else (0.03, 0.25, 0.02)
         return {
             "hammer": Placement(
                 x=(sx - 0.02, sx + 0.0),
-                y=(sy - 0.03, sy + 0.03),
-                yaw=(-0.25, 0.25),
+                y=(sy - spread, sy + spread),
+                yaw=(-turn, turn),
                 z=2 * BIN_FLOOR + HANDLE_HALF[2],
                 radius=0.0,
             ),
             "cube": Placement(
-                x=(bx - 0.02, bx + 0.02), y=(by - 0.02, by + 0.02), z=2 * BIN_FLOOR + CUBE_HALF, radius=0.0
+                x=(bx - cube, bx + cube), y=(by - cube, by + cube), z=2 * BIN_FLOOR + CUBE_HALF, radius=0.0
             ),
         }
 
@@ -182,7 +194,7 @@ class Transport(Task):
     def make_expert(self, env, rng: np.random.Generator) -> Expert:
         flags: dict[str, bool] = {}
         giver = lid_steps(rng) + giver_steps(rng, flags)
-        taker = cube_steps(rng) + taker_handover_steps(rng, flags)
+        taker = [remember_ready_yaw(flags), *cube_steps(rng), *taker_handover_steps(rng, flags)]
         return Expert({GIVER: ArmProgram(GIVER, giver), TAKER: ArmProgram(TAKER, taker)})
 
 

@@ -29,12 +29,14 @@ from ..mjcf import TABLE_TOP, box_object_xml, camera_xml, fmt, world_xml
 from ..scene import Scene
 from .base import Placement, Subtask, Task
 from .vocabulary import (
+    Style,
     carry_pose,
     fingers_on,
     grasp_in_object,
     grasp_pose,
     lifted,
     open_box_geoms,
+    pick_and_place_steps,
     raised,
     resting,
     touched_by_arm,
@@ -178,7 +180,7 @@ class TransportHandover(Task):
     def make_expert(self, env, rng: np.random.Generator) -> Expert:
         flags: dict[str, bool] = {}
         giver = giver_steps(rng, flags)
-        taker = cube_steps(rng) + taker_handover_steps(rng, flags)
+        taker = [remember_ready_yaw(flags), *cube_steps(rng), *taker_handover_steps(rng, flags)]
         return Expert({GIVER: ArmProgram(GIVER, giver), TAKER: ArmProgram(TAKER, taker)})
 
 
@@ -224,49 +226,23 @@ def giver_steps(rng: np.random.Generator, flags: dict[str, bool]) -> list:
     ]
 
 
+def remember_ready_yaw(flags: dict) -> Do:
+    """robot1 notes its wrist's yaw at the ready pose, to come back to it before the handover."""
+    return Do(lambda env: flags.update(taker_ready_yaw=gripper_yaw(env.controllers[TAKER].eef_pose())))
+
+
 def cube_steps(rng: np.random.Generator) -> list:
     """robot1: pick the cube and set it down in bin_front."""
-    speed = rng.uniform(0.014, 0.022)
-    approach = rng.uniform(0.07, 0.11)
-    grip = (0.0, 0.0, rng.uniform(-0.004, 0.004))
+    style = Style.draw(rng)
     carry = rng.uniform(0.14, 0.2)
     (bx, by), _ = BINS["bin_front"]
     spot = np.array([bx + rng.uniform(-0.01, 0.01), by + rng.uniform(-0.01, 0.01), TABLE_TOP + 2 * BIN_FLOOR])
-    held: dict[str, np.ndarray] = {}
 
-    def remember(env):
-        held["grip"], held["rel_yaw"] = grasp_in_object(env, TAKER, "cube")
+    def in_bin(env):
+        # A cube looks the same every 90 degrees: the program sets it down at the nearest of those.
+        return spot + np.array([0.0, 0.0, CUBE_HALF]), 0.0
 
-    def over_bin(env, clearance):
-        centre = spot + np.array([0.0, 0.0, CUBE_HALF + clearance])
-        # A cube looks the same every 90 degrees: set it down at whichever of those the wrist is nearest.
-        current = gripper_yaw(env.controllers[TAKER].eef_pose())
-        yaw = nearest_symmetric_yaw(0.0, current - held["rel_yaw"])
-        return carry_pose(env, TAKER, centre, yaw, held["grip"], held["rel_yaw"])
-
-    def at_carry_height(env):
-        T = env.controllers[TAKER].eef_pose().copy()
-        T[2, 3] = TABLE_TOP + carry
-        return T
-
-    return [
-        MoveTo(
-            lambda env: grasp_pose(env, TAKER, "cube", grip, approach, period=math.pi / 2), OPEN, speed=speed
-        ),
-        MoveTo(
-            lambda env: grasp_pose(env, TAKER, "cube", grip, 0.0, period=math.pi / 2),
-            OPEN,
-            speed=0.01,
-            tol=0.004,
-        ),
-        Hold(CLOSE, 8),
-        Do(remember),
-        MoveTo(at_carry_height, CLOSE, speed=speed),
-        MoveTo(lambda env: over_bin(env, 0.05), CLOSE, speed=speed),
-        MoveTo(lambda env: over_bin(env, 0.004), CLOSE, speed=0.008, tol=0.003, max_steps=60),
-        Hold(OPEN, 6),
-        MoveTo(lambda env: raised(env, TAKER, 0.08), OPEN, speed=speed),
-    ]
+    return pick_and_place_steps(style, "cube", in_bin, arm=TAKER, carry_z=TABLE_TOP + carry)
 
 
 def taker_handover_steps(rng: np.random.Generator, flags: dict[str, bool]) -> list:
@@ -288,7 +264,11 @@ def taker_handover_steps(rng: np.random.Generator, flags: dict[str, bool]) -> li
         flags["taker_closed"] = True
 
     def waiting_pose(env):
-        return top_down(wait_at, gripper_yaw(env.controllers[TAKER].eef_pose()))
+        # Back to the wrist's yaw at the ready pose (the cube may have left it near a joint limit), the
+        # nearer of the two that grasp the hammer alike.
+        ready = flags.get("taker_ready_yaw", gripper_yaw(env.controllers[TAKER].eef_pose()))
+        now = gripper_yaw(env.controllers[TAKER].eef_pose())
+        return top_down(wait_at, nearest_symmetric_yaw(ready, now, math.pi))
 
     def over_bin(env, clearance):
         centre = spot + np.array([0.0, 0.0, HANDLE_HALF[2] + clearance])
