@@ -18,12 +18,19 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from ..expert import CLOSE, OPEN, ArmProgram, Do, Expert, Hold, MoveTo, gripper_yaw, top_down
+from ..expert import OPEN, ArmProgram, Expert, Hold, gripper_yaw, top_down
 from ..mjcf import TABLE_TOP, TEXTURES, fmt, world_xml
 from ..scene import Scene
 from . import vocabulary
 from .base import Placement, Subtask, Task
-from .vocabulary import ARM, SINGLE_ARM_BASE, open_box_geoms, single_arm_agentview_xml
+from .vocabulary import (
+    ARM,
+    SINGLE_ARM_BASE,
+    Style,
+    open_box_geoms,
+    pick_and_place_steps,
+    single_arm_agentview_xml,
+)
 
 TARGET = "tomato_sauce"
 MAX_DISTRACTORS = 5
@@ -217,66 +224,38 @@ class PickPlace(Task):
 def pick_to_basket_steps(rng: np.random.Generator, neighbours: tuple[str, ...]) -> list:
     """Take the target from above, carry it high over the basket, lower it in and let go, with the
     demo-to-demo variation in speed, heights, grasp depth and release point a teleoperator's demos have."""
-    speed = rng.uniform(0.014, 0.022)
-    approach = rng.uniform(0.05, 0.09)  # above the target's top
-    grasp_dz = rng.uniform(0.004, 0.014)  # fingertip point above the target's centre
+    g = BY_NAME[TARGET]
+    # Approach above the target's top; fingertip point 4-14 mm above its centre.
+    style = Style.draw(rng, approach=(0.05 + g.half_height, 0.09 + g.half_height), grasp_dz=(0.004, 0.014))
     carry = rng.uniform(*CARRY_HEIGHT)
     release = rng.uniform(0.004, 0.02)  # target's bottom above the basket floor when let go
     drop_xy = rng.uniform(-0.01, 0.01, size=2)  # where in the basket, off its centre
     yaw_bias = rng.uniform(-0.3, 0.3)
-    g = BY_NAME[TARGET]
-    memory: dict[str, float] = {}
+    chosen: dict[str, float] = {}
 
-    def choose_yaw(env):
-        current = gripper_yaw(env.controllers[ARM].eef_pose())
-        memory["yaw"] = clearest_grasp_yaw(env.scene, neighbours, current + yaw_bias)
+    def clearest(env):
+        # Chosen once, when the hand first heads for the target: the yaw keeping the open fingers clearest
+        # of the neighbours (the target is round, so any yaw grasps it).
+        if "yaw" not in chosen:
+            current = gripper_yaw(env.controllers[ARM].eef_pose())
+            chosen["yaw"] = clearest_grasp_yaw(env.scene, neighbours, current + yaw_bias)
+        return chosen["yaw"]
 
-    def over_target(dz):
-        def goal(env):
-            pos, _ = env.scene.object_pose(TARGET)
-            return top_down((pos[0], pos[1], pos[2] + dz), memory["yaw"])
+    def in_basket(env):
+        x, y = np.array(BASKET_POS) + drop_xy
+        return np.array([x, y, BASKET_FLOOR_TOP + g.half_height]), 0.0
 
-        return goal
-
-    def remember_grasp(env):
-        # How far the target's centre hangs below the fingertip point, for the release height.
-        tcp = env.controllers[ARM].eef_pose()
-        pos, _ = env.scene.object_pose(TARGET)
-        memory["hang"] = tcp[2, 3] - pos[2]
-
-    def lifted(env):
-        T = env.controllers[ARM].eef_pose().copy()
-        T[2, 3] = TABLE_TOP + carry
-        return T
-
-    def over_basket(z_fn):
-        def goal(env):
-            yaw = gripper_yaw(env.controllers[ARM].eef_pose())
-            x, y = np.array(BASKET_POS) + drop_xy
-            return top_down((x, y, z_fn()), yaw)
-
-        return goal
-
-    def release_z():
-        return BASKET_FLOOR_TOP + release + g.half_height + memory["hang"]
-
-    def raised(env):
-        T = env.controllers[ARM].eef_pose().copy()
-        T[2, 3] += 0.1
-        return T
-
-    return [
-        Do(choose_yaw),
-        MoveTo(over_target(g.half_height + approach), OPEN, speed=speed),
-        MoveTo(over_target(grasp_dz), OPEN, speed=0.01, tol=0.004),
-        Hold(CLOSE, 8),
-        Do(remember_grasp),
-        MoveTo(lifted, CLOSE, speed=speed),
-        MoveTo(over_basket(lambda: TABLE_TOP + carry), CLOSE, speed=speed),
-        MoveTo(over_basket(release_z), CLOSE, speed=0.01, tol=0.004, max_steps=80),
-        Hold(OPEN, 6),
-        MoveTo(raised, OPEN, speed=speed),
-    ]
+    return pick_and_place_steps(
+        style,
+        TARGET,
+        in_basket,
+        carry_z=TABLE_TOP + carry,
+        grasp_wrist_yaw=clearest,
+        place_wrist_yaw=lambda env: gripper_yaw(env.controllers[ARM].eef_pose()),
+        set_down=release,
+        level_carry=True,
+        retreat=0.1,
+    )
 
 
 def clearest_grasp_yaw(scene: Scene, neighbours: tuple[str, ...], preferred: float) -> float:
