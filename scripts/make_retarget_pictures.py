@@ -55,9 +55,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--size", type=int, default=240)
     parser.add_argument("--count", type=int, default=4)
+    parser.add_argument("--tasks", default="stack_three,pick_place,coffee,three_piece_assembly,transport")
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    for task in ("stack_three", "pick_place", "transport"):
+    for task in args.tasks.split(","):
         demos, _ = collect_expert_demos(task, 10, seed=0, cameras=())
         generated, _ = SE3Retarget(args.count).generate(demos, seed=0)
         env = make_env(demos)

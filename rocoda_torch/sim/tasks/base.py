@@ -101,6 +101,21 @@ class Task(ABC):
         return tuple(s.signal for s in self.subtasks if s.signal is not None)
 
 
+class PlacementVariants:
+    """A task with MimicGen-style placement ranges: `placement="D0"` (the default, the narrow ranges) or
+    "D1" (wider), recorded in its config so a dataset rebuilds the same variant."""
+
+    VARIANTS = ("D0", "D1")
+
+    def __init__(self, placement: str = "D0") -> None:
+        if placement not in self.VARIANTS:
+            raise ValueError(f"placement must be one of {list(self.VARIANTS)}, got {placement!r}")
+        self.placement = placement
+
+    def config(self) -> dict:
+        return {"placement": self.placement}
+
+
 def _separated(drawn: dict, ranges: dict[str, Placement]) -> bool:
     names = list(drawn)
     for i, a in enumerate(names):

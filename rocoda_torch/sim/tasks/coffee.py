@@ -19,7 +19,7 @@ import numpy as np
 from ..expert import CLOSE, ArmProgram, Expert, Hold, MoveTo, top_down
 from ..mjcf import TABLE_TOP, cylinder_object_xml, fmt, world_xml
 from ..scene import Scene
-from .base import Placement, Subtask, Task
+from .base import Placement, PlacementVariants, Subtask, Task
 from .vocabulary import (
     ARM,
     SINGLE_ARM_BASE,
@@ -125,7 +125,7 @@ def lid_closed(scene: Scene) -> bool:
     return lid_angle(scene) < LID_CLOSED_BELOW
 
 
-class Coffee(Task):
+class Coffee(PlacementVariants, Task):
     name = "coffee"
     arms = {ARM: "robot0_"}
     objects = ("coffee_pod", MACHINE)
@@ -139,14 +139,6 @@ class Coffee(Task):
         Subtask(ARM, "insert", MACHINE),
         Subtask(ARM, None, MACHINE),
     )
-
-    def __init__(self, placement: str = "D0") -> None:
-        if placement not in ("D0", "D1"):
-            raise ValueError(f"placement must be 'D0' or 'D1', got {placement!r}")
-        self.placement = placement
-
-    def config(self) -> dict:
-        return {"placement": self.placement}
 
     def build_xml(self) -> str:
         pod = cylinder_object_xml("coffee_pod", POD_RADIUS, POD_HALF, POD_RGBA, mass=0.05)

@@ -15,7 +15,7 @@ import numpy as np
 from ..expert import OPEN, ArmProgram, Expert, Hold
 from ..mjcf import fmt, world_xml
 from ..scene import Scene
-from .base import Placement, Subtask, Task
+from .base import Placement, PlacementVariants, Subtask, Task
 from .vocabulary import (
     ARM,
     SINGLE_ARM_BASE,
@@ -115,7 +115,7 @@ def seated(scene: Scene, piece: str, support: str, where: np.ndarray) -> bool:
     return bool(centred and deep and turned and Tp[2, 2] > 0.99 and scene.in_contact(piece, support))
 
 
-class ThreePieceAssembly(Task):
+class ThreePieceAssembly(PlacementVariants, Task):
     name = "three_piece_assembly"
     arms = {ARM: "robot0_"}
     objects = ("base", "piece_1", "piece_2")
@@ -130,14 +130,6 @@ class ThreePieceAssembly(Task):
         Subtask(ARM, "grasp_2", "piece_2"),
         Subtask(ARM, None, "piece_1"),
     )
-
-    def __init__(self, placement: str = "D0") -> None:
-        if placement not in ("D0", "D1"):
-            raise ValueError(f"placement must be 'D0' or 'D1', got {placement!r}")
-        self.placement = placement
-
-    def config(self) -> dict:
-        return {"placement": self.placement}
 
     def build_xml(self) -> str:
         return world_xml(

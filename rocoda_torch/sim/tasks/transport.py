@@ -14,29 +14,25 @@ import math
 import numpy as np
 
 from ..expert import CLOSE, OPEN, ArmProgram, Do, Expert, Hold, MoveTo, top_down
-from ..mjcf import TABLE_TOP, box_object_xml, fmt, world_xml
+from ..mjcf import TABLE_TOP, fmt
 from ..scene import Scene
-from .base import Placement, Subtask, Task
+from .base import Placement, PlacementVariants, Subtask, Task
 from .transport_handover import (
-    BASE_X,
     BIN_FLOOR,
-    BIN_RGBA,
-    BINS,
     CUBE_HALF,
     GIVER,
     HANDLE_HALF,
     HEAD_HALF,
-    TABLE_HALF,
     TAKER,
     TransportHandover,
-    agentview_xml,
     bin_xml,
     cube_steps,
     giver_steps,
-    hammer_xml,
+    handover_bodies_xml,
     inside_bin,
     remember_ready_yaw,
     taker_handover_steps,
+    two_arm_world_xml,
 )
 from .vocabulary import (
     fingers_on,
@@ -106,7 +102,7 @@ def lid_off(scene: Scene) -> bool:
     return bool(clear and on_table and resting(scene, "lid") and not touched_by_arm(scene, "lid"))
 
 
-class Transport(Task):
+class Transport(PlacementVariants, Task):
     name = "transport"
     arms = {GIVER: "robot0_", TAKER: "robot1_"}
     objects = ("hammer", "cube", "lid")
@@ -115,39 +111,22 @@ class Transport(Task):
     horizon = 600
     symmetries = {"cube": "cube", "lid": 2}
     success_signals = ("place_cube", "place_hammer")
+    # robot0 first takes the lid off (set down at a spot on the table: the world's frame), then the rest
+    # is transport_handover's.
     subtasks = (
         Subtask(GIVER, "grasp_lid", "lid"),
-        Subtask(GIVER, "lid_off", None),  # the lid goes to a spot on the table: the world's frame
-        Subtask(GIVER, "grasp_hammer", "hammer"),
-        Subtask(GIVER, None, None, sync="handover"),
-        Subtask(TAKER, "grasp_cube", "cube"),
-        Subtask(TAKER, "place_cube", "bin_front"),
-        Subtask(TAKER, "grasp_hammer_r1", "hammer", sync="handover"),
-        Subtask(TAKER, None, "target_bin"),
+        Subtask(GIVER, "lid_off", None),
+        *TransportHandover.subtasks,
     )
 
-    def __init__(self, placement: str = "D0") -> None:
-        if placement not in ("D0", "D1"):
-            raise ValueError(f"placement must be 'D0' or 'D1', got {placement!r}")
-        self.placement = placement
-
-    def config(self) -> dict:
-        return {"placement": self.placement}
-
     def build_xml(self) -> str:
-        bodies = hammer_xml() + box_object_xml("cube", (CUBE_HALF,) * 3, (0.85, 0.15, 0.1, 1)) + lid_xml()
-        bodies += "".join(bin_xml(n, c, h, BIN_RGBA[n]) for n, (c, h) in BINS.items())
-        bodies += start_bin_xml() + bin_xml(BACK_BIN, BACK_CENTRE, BACK_INNER, BACK_RGBA)
-        return world_xml(
-            self.name,
-            arms=[
-                ("robot0_", (-BASE_X, 0.0, TABLE_TOP), 0.0),
-                ("robot1_", (BASE_X, 0.0, TABLE_TOP), math.pi),
-            ],
-            bodies=bodies,
-            cameras=agentview_xml(),
-            table_size=TABLE_HALF,
+        bodies = (
+            handover_bodies_xml()
+            + lid_xml()
+            + start_bin_xml()
+            + bin_xml(BACK_BIN, BACK_CENTRE, BACK_INNER, BACK_RGBA)
         )
+        return two_arm_world_xml(self.name, bodies)
 
     def placements(self) -> dict[str, Placement]:
         # The hammer lies in the start bin pointing roughly at robot1; the cube sits in the back bin.

@@ -89,6 +89,23 @@ def bin_xml(name: str, centre, inner_half, rgba) -> str:
     return f'<body name="{name}" pos="{fmt((centre[0], centre[1], TABLE_TOP))}">{geoms}</body>'
 
 
+def handover_bodies_xml() -> str:
+    """The hammer, the cube and robot1's two bins."""
+    bodies = hammer_xml() + box_object_xml("cube", (CUBE_HALF,) * 3, (0.85, 0.15, 0.1, 1))
+    return bodies + "".join(bin_xml(n, c, h, BIN_RGBA[n]) for n, (c, h) in BINS.items())
+
+
+def two_arm_world_xml(name: str, bodies: str) -> str:
+    """The long table with robot0 and robot1 facing each other across it, and the front camera."""
+    return world_xml(
+        name,
+        arms=[("robot0_", (-BASE_X, 0.0, TABLE_TOP), 0.0), ("robot1_", (BASE_X, 0.0, TABLE_TOP), math.pi)],
+        bodies=bodies,
+        cameras=agentview_xml(),
+        table_size=TABLE_HALF,
+    )
+
+
 def agentview_xml() -> str:
     # From the front edge of the long table, high enough to see both arms and all bins.
     return camera_xml("agentview", (0.0, -1.45, 2.0), (0.0, 0.05, 0.92), fovy=58)
@@ -125,18 +142,7 @@ class TransportHandover(Task):
     )
 
     def build_xml(self) -> str:
-        bodies = hammer_xml() + box_object_xml("cube", (CUBE_HALF,) * 3, (0.85, 0.15, 0.1, 1))
-        bodies += "".join(bin_xml(n, c, h, BIN_RGBA[n]) for n, (c, h) in BINS.items())
-        return world_xml(
-            self.name,
-            arms=[
-                ("robot0_", (-BASE_X, 0.0, TABLE_TOP), 0.0),
-                ("robot1_", (BASE_X, 0.0, TABLE_TOP), math.pi),
-            ],
-            bodies=bodies,
-            cameras=agentview_xml(),
-            table_size=TABLE_HALF,
-        )
+        return two_arm_world_xml(self.name, handover_bodies_xml())
 
     def placements(self) -> dict[str, Placement]:
         # The hammer points roughly from robot0 to robot1, so robot1 can reach its head end at the handover.
