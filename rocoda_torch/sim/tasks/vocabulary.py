@@ -19,6 +19,7 @@ ARM = "robot0"
 LIFT = 0.01  # how far above its resting height an object must be to count as lifted
 REST_SPEED = 0.05  # m/s below which an object counts as resting
 SINGLE_ARM_BASE = (-0.56, 0.0, TABLE_TOP)  # where a one-arm task's robot0 stands, facing +x
+FINGER_PAD_INNER = 0.006  # a built-in finger pad's inner face sits this far from the centre at zero opening
 
 
 # ---- model pieces ------------------------------------------------------------------------------------
@@ -158,9 +159,6 @@ def preshape_command(half_width: float, margin: float = 0.003) -> float:
     from there instead of slamming into it from wide open (a fast pad knocks a block over)."""
     opening = min(FINGER_TRAVEL, half_width + margin - FINGER_PAD_INNER)
     return float(min(-0.05, 1.0 - 2.0 * opening / FINGER_TRAVEL))
-
-
-FINGER_PAD_INNER = 0.006  # a finger pad's inner face sits this far from the centre line at zero opening
 
 
 # ---- the pick-and-place program --------------------------------------------------------------------------
