@@ -9,6 +9,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+from raw_state import free_joint_address, rotation_wxyz
 
 import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 from rocoda_torch.sim.record import collect_expert_demos, episode_rng, record_expert
@@ -20,35 +21,20 @@ from rocoda_torch.transforms import CausalResample, SE3Retarget
 P = frozenset
 
 
-def _rotation(q):
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def _addresses(model):
-    def free(body):
-        j = model.body_jntadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)]
-        return int(model.jnt_qposadr[j])
-
     lid = int(model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, LID_JOINT)])
-    return free("coffee_pod"), free("coffee_machine"), lid
+    return free_joint_address(model, "coffee_pod"), free_joint_address(model, "coffee_machine"), lid
 
 
 def brewed(model, state) -> bool:
     """Pod upright in the holder's cup on its floor, lid shut: from qpos alone."""
     pod, machine, lid = _addresses(model)
     qpos = state[1 : 1 + model.nq]
-    R = _rotation(qpos[machine + 3 : machine + 7])
+    R = rotation_wxyz(qpos[machine + 3 : machine + 7])
     rel = R.T @ (qpos[pod : pod + 3] - qpos[machine : machine + 3])
     in_cup = abs(rel[0] - HOLDER_X) < HOLDER_INNER and abs(rel[1]) < HOLDER_INNER
     on_floor = abs(rel[2] - (HOLDER_FLOOR + POD_HALF)) < 0.006
-    upright = _rotation(qpos[pod + 3 : pod + 7])[2, 2] > 0.97
+    upright = rotation_wxyz(qpos[pod + 3 : pod + 7])[2, 2] > 0.97
     return bool(in_cup and on_floor and upright and qpos[lid] < 0.1)
 
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 import pytest
+from raw_state import body_pose
 
 import rocoda_torch  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 from rocoda_torch.sim.record import collect_expert_demos, episode_rng, record_expert
@@ -26,24 +26,10 @@ from rocoda_torch.transforms import CausalResample, SE3Retarget
 P = frozenset
 
 
-def _pose(model, qpos, body):
-    j = model.body_jntadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)]
-    a = int(model.jnt_qposadr[j])
-    w, x, y, z = qpos[a + 3 : a + 7]
-    R = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-    return qpos[a : a + 3].copy(), R
-
-
 def sits_in(model, state, piece, support, depth) -> bool:
     """`piece`'s centre `depth` above `support`'s origin, within 4 mm, turned its way (mod 180 deg)."""
     qpos = state[1 : 1 + model.nq]
-    (p, Rp), (s, Rs) = _pose(model, qpos, piece), _pose(model, qpos, support)
+    (p, Rp), (s, Rs) = body_pose(model, qpos, piece), body_pose(model, qpos, support)
     rel = Rs.T @ (p - s)
     R = Rs.T @ Rp
     yaw = math.atan2(R[1, 0], R[0, 0])
