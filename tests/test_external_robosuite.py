@@ -18,7 +18,7 @@ import torch
 from rocoda_torch.cli import main
 from rocoda_torch.datasets import AugmentedDemoDataset
 from rocoda_torch.io import read_robomimic
-from rocoda_torch.sim.boundary import make_env
+from rocoda_torch.sim.boundary import SimOptions, make_env
 from rocoda_torch.sim.model_file import asset_roots, prepare_xml
 from rocoda_torch.transforms import CausalResample, SE3Retarget
 
@@ -352,3 +352,79 @@ def test_gripper_factorisation_changes_fingers_only_where_the_arm_touches_nothin
             recorded = [np.asarray(d.states)[:, fingers] for d in episodes]
             assert any(np.all(r == cf.states[t, fingers], axis=1).any() for r in recorded)
     assert differing > 0
+
+
+def _robosuite_osc_torques(model, data, ctrl) -> np.ndarray:
+    """robosuite OSC_POSE's law written out from its formula, on the arm's own mass-matrix block:
+    J^T [Lambda_p (kp e_p - kd v_p); Lambda_r (kp e_r - kd w)] + projected null-space pull + bias."""
+    dof = ctrl.dof_idx
+    M_full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, M_full) if not hasattr(data, "qM") else mujoco.mj_fullM(
+        model, M_full, data.qM
+    )
+    M = M_full[np.ix_(dof, dof)]
+    jp, jr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jp, jr, ctrl.site)
+    J = np.vstack((jp[:, dof], jr[:, dof]))
+    Minv = np.linalg.inv(M)
+    lam_p = np.linalg.inv(J[:3] @ Minv @ J[:3].T)
+    lam_r = np.linalg.inv(J[3:] @ Minv @ J[3:].T)
+    lam = np.linalg.inv(J @ Minv @ J.T)
+    R = data.site_xmat[ctrl.site].reshape(3, 3)
+    G = ctrl.goal[:3, :3]
+    e_p = ctrl.goal[:3, 3] - data.site_xpos[ctrl.site]
+    e_r = 0.5 * sum(np.cross(R[:, i], G[:, i]) for i in range(3))
+    qd = data.qvel[dof]
+    v = J @ qd
+    kp, kd = 150.0, 2 * np.sqrt(150.0)
+    tau = J[:3].T @ lam_p @ (kp * e_p - kd * v[:3]) + J[3:].T @ lam_r @ (kp * e_r - kd * v[3:])
+    jbar = Minv @ J.T @ lam
+    null = (np.eye(len(dof)) - J.T @ jbar.T) @ (
+        M @ (10.0 * (ctrl.q_rest - data.qpos[ctrl.qpos_idx]) - 2 * np.sqrt(10.0) * qd)
+    )
+    return tau + null + data.qfrc_bias[dof]
+
+
+def test_torque_law_is_robosuites_osc_and_its_refresh_interval_trades_little(recorded):
+    _, episodes = recorded
+    env = make_env(episodes, options=SimOptions(osc_refresh_every=1))
+    ctrl = next(iter(env.controllers.values()))
+    assert ctrl.refresh_every == 1
+    ep = episodes[0]
+    states, actions = np.asarray(ep.states), np.asarray(ep.actions)
+    m, d = env.model, env.scene.data
+    for t in (0, 20, 40):
+        env.start_episode(states[t])
+        ctrl.apply_delta(actions[t])
+        ctrl.begin_control_step()
+        mujoco.mj_step1(m, d)
+        expected = _robosuite_osc_torques(m, d, ctrl)
+        assert np.allclose(ctrl._torques(), expected, rtol=1e-6, atol=1e-6), t
+    # Refreshing the law's matrices every 5 substeps (the default) instead of every one: the replayed arm
+    # stays within a few mrad of the exact law's over a whole demo.
+    paths = {}
+    for every in (1, 5):
+        env = make_env(episodes, options=SimOptions(osc_refresh_every=every))
+        env.start_episode(states[0])
+        qi = next(iter(env.controllers.values())).qpos_idx
+        path = []
+        for a in actions:
+            env.step(a)
+            path.append(env.get_state()[1:][qi])
+        paths[every] = np.array(path)
+    assert np.abs(paths[5] - paths[1]).max() < 0.02
+    with pytest.raises(ValueError, match="osc_refresh_every"):
+        SimOptions(osc_refresh_every=0)
+
+
+def test_waiting_for_the_torque_driven_hand_keeps_more_trials(recorded):
+    """robosuite's compliant arm lags a moved path recorded at its top speed; with MimicGen's timing it
+    opens the gripper before it is over cubeB. Waiting for the hand keeps more of the same 20 trials."""
+    _, episodes = recorded
+    kept = {}
+    for wait in ("never", "torque_arms"):
+        r = SE3Retarget(20, mode="attempts", wait_for_hand=wait).retargeter(episodes.without_frames())
+        kept[wait] = sum(r.attempt(0, i).success for i in range(20))
+    assert kept["torque_arms"] > kept["never"], kept
+    with pytest.raises(ValueError, match="wait_for_hand"):
+        SE3Retarget(1, wait_for_hand="sometimes")

@@ -27,6 +27,7 @@ from .sources import SourceDemo, subtask_bounds
 
 STREAM = 0x5E3  # random stream id of retargeting
 SELECTIONS = ("random", "nearest")
+WAIT_FOR_HAND = ("torque_arms", "always", "never")
 
 
 MAX_HELD_SHIFT = 0.03  # metres: a larger in-hand difference is another grasp, not an offset to correct
@@ -63,8 +64,22 @@ class RetargetConfig:
     # just the hand, follows the source's path relative to the target: a few millimetres of grasp offset
     # decide a tight insertion. False is MimicGen's behaviour (the hand's path only).
     held_object_correction: bool = True
+    # The path waits for the hand: while an arm is further from its commanded pose than the source was from
+    # its own at that step, plus `max_lag` metres (or `max_lag_rot` radians), the next poses are held back,
+    # for every arm at once (at most `max_wait` steps in a row). A moved path can be longer than the
+    # source's, and a compliant, torque-driven arm then falls behind a path recorded at its top speed and
+    # opens the gripper before it is there. "torque_arms" waits in scenes with such an arm (robosuite's);
+    # position-servo arms (the built-in Panda) keep up, and waiting there only costs time (measured:
+    # docs/retarget.md). "never" is MimicGen's timing, one source step per control step.
+    wait_for_hand: str = "torque_arms"  # or "always", "never"
+    max_lag: float = 0.02
+    max_lag_rot: float = 0.2
+    max_lag_at_gripper: float = 0.005  # metres, before a step that opens or closes the gripper
+    max_wait: int = 10
 
     def __post_init__(self) -> None:
+        if self.wait_for_hand not in WAIT_FOR_HAND:
+            raise ValueError(f"wait_for_hand must be one of {WAIT_FOR_HAND}, got {self.wait_for_hand!r}")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
         lo, hi = self.offset_range
@@ -94,6 +109,7 @@ class _ArmState:
     last_grip: float = -1.0
     last_q: np.ndarray | None = None
     correction: np.ndarray | None = None  # the last held-object correction measured
+    allowed_lag: tuple[float, float] | None = None  # (metres, radians) behind the last commanded pose
 
     @property
     def finished(self) -> bool:
@@ -132,6 +148,8 @@ class Retargeter:
             scene = env.scene
             self.kin = {a: ArmKinematics(scene.model, scene.arm_specs[a]) for a in self.arms}
         self.max_steps = int(config.max_steps_factor * max(s.length for s in sources))
+        torque = any(c.torque for c in env.controllers.values())
+        self._waits = config.wait_for_hand == "always" or (config.wait_for_hand == "torque_arms" and torque)
         self.causes: Counter = Counter()
 
     # ---- one trial -----------------------------------------------------------------------------------
@@ -154,6 +172,7 @@ class Retargeter:
         }
         self._bounds: dict[int, dict[str, list[tuple[int, int]]]] = {}
         self._sync: dict[str, dict] = {}
+        self._waited = {"path": 0, "gripper": 0}  # steps waited for a lagging arm since it caught up
         self._fixed_source = source is not None
         self._trial_source: int | None = source  # the one source of every arm when not per_subtask
         arms = {arm: _ArmState(list(subs)) for arm, subs in self.arm_subtasks.items()}
@@ -418,6 +437,11 @@ class Retargeter:
                     held_src = np.linalg.solve(src.eef[t, a], src.objects[held][t])
                 helds[j] = (held, held_src, base[j])
             st.correction = correction
+        # How far the source's hand was from its commanded pose at each step: the lag the path allows.
+        src, a = self.sources[i], self.arms.index(arm)
+        lead = pad + n_bridge
+        steps = [s + max(0, j - lead) for j in range(len(all_poses))]
+        lags = [pose_distance(src.eef[t, a], src.target[t, a]) for t in steps]
         qs = [None] * len(all_poses)
         if self.kin:
             # Tracked steps get their joint targets when they are reached (their pose is not known yet).
@@ -430,8 +454,8 @@ class Retargeter:
         k = st.k
         tag = k if advance else -1
         st.queue = [
-            (p, float(g), q, tag, tr, h)
-            for p, g, q, tr, h in zip(all_poses, all_grips, qs, tracks, helds, strict=True)
+            (p, float(g), q, tag, tr, h, lag)
+            for p, g, q, tr, h, lag in zip(all_poses, all_grips, qs, tracks, helds, lags, strict=True)
         ]
         if advance:
             st.k += 1
@@ -469,13 +493,66 @@ class Retargeter:
         return np.concatenate(out)
 
     # ---- acting --------------------------------------------------------------------------------------
+    def _turn_pose(self, st: _ArmState) -> tuple[np.ndarray, np.ndarray | None, tuple[float, float]] | None:
+        """(pose, joint target, allowed lag) of the next queued step when it opens or closes the gripper and
+        its pose is known before it is reached (not a tracked step); else None."""
+        if not st.queue:
+            return None
+        pose, grip, q, _, track, held, lag = st.queue[0]
+        if np.sign(grip) == np.sign(st.last_grip) or track is not None:
+            return None
+        if held is not None:
+            if held[1] is not None:
+                return None  # its correction is measured when it is reached
+            pose = held[2] @ st.correction
+        return pose, q, lag
+
+    def _lagging(self, arms: dict[str, _ArmState]) -> tuple[bool, bool]:
+        """(some arm with poses still queued is further behind its commanded pose than allowed, one of
+        those is about to open or close its gripper). Before a gripper change the hand is compared with the
+        pose the change happens at, within `max_lag_at_gripper`: a grasp or a release a few cm off fails."""
+        cfg = self.config
+        lagging = at_gripper = False
+        for arm, st in arms.items():
+            if not st.queue or st.allowed_lag is None:
+                continue
+            turn = self._turn_pose(st)
+            goal, (lag_p, lag_r) = (st.last_target, st.allowed_lag) if turn is None else (turn[0], turn[2])
+            dp, dr = pose_distance(self.env.controllers[arm].eef_pose(), goal)
+            tol_p = cfg.max_lag if turn is None else cfg.max_lag_at_gripper
+            if dp > lag_p + tol_p or dr > lag_r + cfg.max_lag_rot:
+                lagging = True
+                at_gripper |= turn is not None
+        return lagging, at_gripper
+
     def _act(self, arms: dict[str, _ArmState], rng, checks: list, step: int) -> tuple[np.ndarray, np.ndarray]:
         parts, targets = [], []
+        hold = False
+        if self._waits:
+            lagging, at_gripper = self._lagging(arms)
+            # Waits along the path and before a gripper change have a budget each; a budget is renewed
+            # when the hands catch up (or the gripper changed). A spent one means the hand is held off its
+            # pose (pressing on an object, say): the path goes on without waiting.
+            key = "gripper" if at_gripper else "path"
+            if not lagging:
+                self._waited = dict.fromkeys(self._waited, 0)
+            elif self._waited[key] < self.config.max_wait:
+                hold = True
+                self._waited[key] += 1
+                # The wait is not the arm's fault: the subtask deadlines move with it.
+                checks[:] = [(a, sig, deadline + 1) for a, sig, deadline in checks]
         for arm in self.arms:
             st = arms[arm]
             ctrl = self.env.controllers[arm]
-            if st.queue:
-                pose, grip, q, k, track, held = st.queue.pop(0)
+            turn = self._turn_pose(st) if hold else None
+            if turn is not None:  # waiting to open or close the gripper: go to where that happens first
+                st.last_target = turn[0]
+                if turn[1] is not None:
+                    st.last_q = turn[1]
+            if st.queue and not hold:
+                pose, grip, q, k, track, held, st.allowed_lag = st.queue.pop(0)
+                if np.sign(grip) != np.sign(st.last_grip):
+                    self._waited["gripper"] = 0
                 if held is not None:
                     C = self._held_now(arm, held[0], held[1]) if held[1] is not None else None
                     if C is not None:

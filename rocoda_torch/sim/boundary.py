@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..episodes import EpisodeSet
+from .controller import REFRESH_EVERY
 from .env import ControlledEnv
 from .scene import Scene
 from .task_env import TaskEnv
@@ -37,6 +38,13 @@ class SimOptions:
     # success(scene) -> bool replacing the end configuration learned from the sources (a module-level
     # function, so that worker processes can use it)
     success: Callable[[Scene], bool] | None = None
+    # Torque-driven arms: physics substeps between two computations of the operational-space law's
+    # matrices (1 recomputes them at every substep, as robosuite does; docs/external.md has the trade-off)
+    osc_refresh_every: int = REFRESH_EVERY
+
+    def __post_init__(self) -> None:
+        if int(self.osc_refresh_every) < 1:
+            raise ValueError(f"SimOptions.osc_refresh_every must be >= 1, got {self.osc_refresh_every!r}")
 
     def config(self) -> dict[str, Any]:
         """What changes a stage's output, JSON-able (stages put it in their cache keys)."""
@@ -47,6 +55,7 @@ class SimOptions:
             "success": None
             if self.success is None
             else f"{self.success.__module__}.{self.success.__qualname__}",
+            "osc_refresh_every": int(self.osc_refresh_every),
         }
 
 
@@ -68,6 +77,7 @@ def make_env(
         arms=opts.arms,
         objects=opts.objects,
         success=opts.success,
+        osc_refresh_every=opts.osc_refresh_every,
     )
 
 

@@ -37,6 +37,26 @@ OSC_NULL_KP = 10.0
 JOINT_KP = 100.0  # joint-space PD of torque-driven arms given joint targets
 _RIDGE_6 = 1e-9 * np.eye(6)  # keeps the task-space inverses finite at a singular configuration
 _BLOCK_DIAGONAL = np.kron(np.eye(2), np.ones((3, 3)))
+REFRESH_EVERY = 5  # measured: docs/external.md
+
+
+_XYZ, _YZX, _ZXY = [0, 1, 2], [1, 2, 0], [2, 0, 1]
+
+
+def _rotation_error_matrix(G: np.ndarray) -> np.ndarray:
+    """L (3, 9) with L @ R.ravel() = 0.5 * sum_i R[:, i] x G[:, i] (robosuite's orientation error)."""
+    # Component k of r_i x g_i is R[a, i] G[b, i] - R[b, i] G[a, i], (k, a, b) cyclic.
+    L = np.zeros((3, 3, 3))  # [component, row of R, column of R]
+    L[_XYZ, _YZX] = 0.5 * G[_ZXY]
+    L[_XYZ, _ZXY] = -0.5 * G[_YZX]
+    return L.reshape(3, 9)
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """A run of consecutive indices as a slice (a view, cheaper to read at every substep)."""
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
 
 
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -107,6 +127,8 @@ class ArmController:
         self.needs_substeps = self.torque
         gear = m.actuator_gear[self.act_idx, 0]
         self._gear = np.where(gear == 0, 1.0, gear)
+        self._geared = bool(np.any(self._gear != 1.0))
+        self._q, self._v, self._act = (_as_slice(i) for i in (self.qpos_idx, self.dof_idx, self.act_idx))
         limited = m.actuator_ctrllimited[self.act_idx].astype(bool)
         rng = m.actuator_ctrlrange[self.act_idx]
         self._tau_lo = np.where(limited, rng[:, 0], -np.inf)
@@ -122,6 +144,10 @@ class ArmController:
         self.joint_goal: np.ndarray | None = None  # torque drive: joint targets instead of a pose
         self.gripper_goal = -1.0
         self.gripper_now = -1.0  # the gripper command actually applied (moves at gripper_speed)
+        self.refresh_every = REFRESH_EVERY  # torque drive: substeps between two computations of its matrices
+        self._law: tuple[np.ndarray, np.ndarray] | None = None
+        self._rot_error = _rotation_error_matrix(np.eye(3))
+        self._substep_count = 0
 
     # ---- reading -------------------------------------------------------------------------------------
     def joint_positions(self, data: mujoco.MjData | None = None) -> np.ndarray:
@@ -208,27 +234,55 @@ class ArmController:
             s = float(np.mean((self.scene.data.ctrl[self.grip_act_idx] - lo) / span))
             self.gripper_now = float(np.clip(2.0 * s - 1.0, -1.0, 1.0))
 
+    def begin_control_step(self) -> None:
+        """Start a control step's substeps: the torque law's matrices are taken afresh from this state."""
+        self._substep_count = 0
+        self._law = None
+        self._rot_error = _rotation_error_matrix(self.goal[:3, :3])  # the goal holds for the whole step
+
     def substep(self) -> None:
         """Torques of a torque-driven arm for the next physics substep."""
-        self.scene.data.ctrl[self.act_idx] = np.clip(self._torques(), self._tau_lo, self._tau_hi) / self._gear
+        tau = self._torques()
+        np.maximum(tau, self._tau_lo, out=tau)  # two ufuncs: cheaper than np.clip's wrapper
+        np.minimum(tau, self._tau_hi, out=tau)
+        if self._geared:
+            tau /= self._gear
+        self.scene.data.ctrl[self._act] = tau
 
     def _torques(self) -> np.ndarray:
-        """OSC torques, written with few numpy calls: it runs at every physics substep."""
+        """The torque law at this substep: `W z + c + bias`, z = (tool position, tool rotation matrix,
+        joint positions, joint velocities) read from the state, the bias forces (gravity, Coriolis) from
+        MuJoCo. One concatenation and one product: it runs at every physics substep.
+
+        The pose and orientation errors are exactly linear in z for a fixed goal; W and c hold the
+        state-dependent matrices (mass matrix, Jacobian, task-space inertia), which robosuite's OSC_POSE
+        recomputes at every substep. Their computation is most of the controller's cost and they change
+        little over a few 2 ms substeps, so they are refreshed every `refresh_every` substeps (1: at
+        every one, as robosuite)."""
+        d = self.scene.data
+        if self._law is None or self._substep_count % self.refresh_every == 0:
+            self._law = self._law_matrices()
+        self._substep_count += 1
+        W, c = self._law
+        z = np.concatenate((d.site_xpos[self.site], d.site_xmat[self.site], d.qpos[self._q], d.qvel[self._v]))
+        tau = W @ z
+        tau += c
+        tau += d.qfrc_bias[self._v]
+        return tau
+
+    def _law_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """(W, c) of the torque law at the current state (see `_torques`)."""
         m, d = self.scene.model, self.scene.data
-        dof = self.dof_idx
-        q, qd = d.qpos[self.qpos_idx], d.qvel[dof]
+        n, dof = self.dof, self.dof_idx
         _full_mass(m, d, self._mass)
-        M = self._mass.take(self._mass_idx).reshape(self.dof, self.dof)
-        bias = d.qfrc_bias[dof]
-        if self.joint_goal is not None:
-            kd = 2.0 * np.sqrt(JOINT_KP)
-            return M @ (JOINT_KP * (self.joint_goal - q) - kd * qd) + bias
+        M = self._mass.take(self._mass_idx).reshape(n, n)
+        W = np.zeros((n, 12 + 2 * n))
+        if self.joint_goal is not None:  # M (kp (q_goal - q) - kd qd)
+            W[:, 12 : 12 + n] = -JOINT_KP * M
+            W[:, 12 + n :] = -2.0 * np.sqrt(JOINT_KP) * M
+            return W, JOINT_KP * (M @ self.joint_goal)
         mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self.site)
         J = self._jac[:, dof]
-        R, G = d.site_xmat[self.site].reshape(3, 3), self.goal[:3, :3]
-        e_pos = self.goal[:3, 3] - d.site_xpos[self.site]
-        # robosuite's orientation error: half the sum of the cross products of current and goal axes.
-        e_rot = 0.5 * (R[[1, 2, 0]] * G[[2, 0, 1]] - R[[2, 0, 1]] * G[[1, 2, 0]]).sum(axis=1)
         X = np.linalg.solve(M, J.T)  # M^-1 J^T
         # The inverse task-space inertia, then its block-diagonal part beside it: position and orientation
         # decoupled, each with its own task-space inertia (robosuite's default), and the full one for the
@@ -238,16 +292,21 @@ class ArmController:
         np.multiply(pair[0], _BLOCK_DIAGONAL, out=pair[1])
         pair += _RIDGE_6
         lam, lam_pr = np.linalg.inv(pair)
-        lam_p, lam_r = lam_pr[:3, :3], lam_pr[3:, 3:]
-        v = J @ qd
-        kd = 2.0 * np.sqrt(OSC_KP)
-        force = lam_p @ (OSC_KP * e_pos - kd * v[:3])
-        torque = lam_r @ (OSC_KP * e_rot - kd * v[3:])
-        tau = J[:3].T @ force + J[3:].T @ torque
+        A = np.empty((n, 6))  # torques per unit pose error
+        np.matmul(J[:3].T, lam_pr[:3, :3], out=A[:, :3])
+        np.matmul(J[3:].T, lam_pr[3:, 3:], out=A[:, 3:])
+        A *= OSC_KP
         # Null-space pull to the rest pose, projected (I - J^T Jbar^T) so it does not move the end effector.
-        kd_null = 2.0 * np.sqrt(OSC_NULL_KP)
-        tau_null = M @ (OSC_NULL_KP * (self.q_rest - q) - kd_null * qd)
-        return tau + tau_null - J.T @ (lam @ (X.T @ tau_null)) + bias
+        null = (self._eye - J.T @ (lam @ X.T)) @ M
+        kd = 2.0 * np.sqrt(OSC_KP)
+        # e_pos = goal - x; e_rot = robosuite's orientation error, half the sum of the cross products of the
+        # current and goal axes, linear in the entries of the current rotation matrix R.
+        W[:, :3] = -A[:, :3]
+        W[:, 3:12] = A[:, 3:] @ self._rot_error
+        W[:, 12 : 12 + n] = -OSC_NULL_KP * null
+        W[:, 12 + n :] = -(kd / OSC_KP) * (A @ J) - 2.0 * np.sqrt(OSC_NULL_KP) * null
+        c = A[:, :3] @ self.goal[:3, 3] + OSC_NULL_KP * (null @ self.q_rest)
+        return W, c
 
     # ---- inverse kinematics ----------------------------------------------------------------------------
     def _ik_step(self, data: mujoco.MjData, q: np.ndarray, goal: np.ndarray) -> np.ndarray:

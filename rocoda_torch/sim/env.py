@@ -115,6 +115,8 @@ class ControlledEnv(ABC):
         if self._substepped:
             # Torques from the kinematics of the state they act on: step1 (positions, velocities, mass
             # matrix, bias forces), the control law, then step2 (forces and integration).
+            for ctrl in self._substepped:
+                ctrl.begin_control_step()
             for _ in range(self.substeps):
                 mujoco.mj_step1(m, d)
                 for ctrl in self._substepped:

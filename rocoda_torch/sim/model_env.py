@@ -24,6 +24,7 @@ import numpy as np
 from ..episodes import EpisodeMeta, EpisodeSet
 from ..io.robomimic import find_key
 from .arms import ArmSpec
+from .controller import REFRESH_EVERY
 from .env import ControlledEnv
 from .model_file import load_model
 from .obs_recipes import ObsRecipes
@@ -52,6 +53,7 @@ class ModelFileEnv(ControlledEnv):
         arms: Mapping[str, ArmSpec] | None = None,
         objects: Mapping[str, str] | Sequence[str] | None = None,
         success: Callable[[Scene], bool] | None = None,
+        osc_refresh_every: int = REFRESH_EVERY,
     ) -> None:
         where_file = episodes.path or "the episodes"
         if not len(episodes):
@@ -100,6 +102,8 @@ class ModelFileEnv(ControlledEnv):
             pos_scale=space.pos_scale,
             rot_scale=space.rot_scale,
         )
+        for ctrl in self.controllers.values():
+            ctrl.refresh_every = int(osc_refresh_every)
         self.source_meta = meta
         self.objects = tuple(scene.object_names)
         self.symmetries = {o: s for o in self.objects if (s := _symmetry(scene, o)) is not None}
