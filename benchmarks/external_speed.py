@@ -72,6 +72,50 @@ def rerender(episodes, env) -> tuple[float, float]:
     return float(np.mean(whole)), float(np.mean(off_floor))
 
 
+def render_breakdown(episodes, env, frames: int) -> list[list[str]]:
+    """Where the rendering time goes: states/s for both cameras with parts of robosuite's visual setup
+    left out, and how far each variant's frames are from the full render (grey levels 0-255)."""
+    m, scene = env.model, env.scene
+    states = np.concatenate([np.asarray(ep.states) for ep in episodes])
+    picks = states[np.linspace(0, len(states) - 1, frames).astype(int)]
+    floor = (
+        m.material("floorplane").id if "floorplane" in {m.material(i).name for i in range(m.nmat)} else None
+    )
+
+    def run() -> tuple[float, np.ndarray]:
+        scene.close()  # a fresh context: mesh uploads and settings take effect
+        env.set_render_state(picks[0])
+        scene.render(CAMERAS[0], 84, 84)
+        out = []
+        start = time.perf_counter()
+        for state in picks:
+            env.set_render_state(state)
+            out.append([scene.render(cam, 84, 84) for cam in CAMERAS])
+        return len(picks) / (time.perf_counter() - start), np.asarray(out, dtype=np.float64)
+
+    full_rate, full = run()
+    rows = [["as recorded (reflective floor, 4x multisampling, visual meshes)", f"{full_rate:.1f}", "0"]]
+    variants = []
+    if floor is not None and m.mat_reflectance[floor] > 0:
+        variants.append(("floor reflection off", lambda on: m.mat_reflectance.__setitem__(floor, on)))
+    samples = int(m.vis.quality.offsamples)
+    variants.append(("no multisampling", lambda on: setattr(m.vis.quality, "offsamples", on)))
+    group = int(scene.visual.geomgroup[1])
+    variants.append(
+        ("visual meshes hidden (geom group 1)", lambda on: scene.visual.geomgroup.__setitem__(1, on))
+    )
+    saved = {"floor reflection off": float(m.mat_reflectance[floor]) if floor is not None else 0.0}
+    saved["no multisampling"] = samples
+    saved["visual meshes hidden (geom group 1)"] = group
+    for label, setter in variants:
+        setter(0)
+        rate, frames_ = run()
+        setter(saved[label])
+        rows.append([label, f"{rate:.1f}", f"{np.abs(frames_ - full).mean():.2f}"])
+    scene.close()
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="a run of under a minute")
@@ -81,14 +125,17 @@ def main() -> None:
     attempts = 10 if args.quick else 50
     per_episode = 1 if args.quick else 4
     rows, results, chart = [], {}, {"cf": [], "se3": []}
+    breakdown = []
     for robot in robots:
         episodes = read_robomimic(FIXTURES / f"stack_{robot}.hdf5")
         env = make_env(episodes)
         diff, diff_off_floor = rerender(episodes, env)
+        if robot == "panda":
+            breakdown = render_breakdown(episodes, env, 10 if args.quick else 40)
         cf = counterfactual_rate(episodes, per_episode)
         faces = int(env.model.nmeshface)
         r = SE3Retarget(attempts, mode="attempts").retargeter(episodes.without_frames())
-        trials, elapsed, bare = timed_trials(r, attempts)
+        trials, elapsed, bare = timed_trials(r, attempts, episodes)
         wins = sum(t.success for t in trials)
         causes = Counter(t.cause for t in trials if not t.success)
         rows.append(
@@ -150,7 +197,12 @@ def main() -> None:
         + f"\n\nTargets: >= 250 counterfactual states/s (30x the {ALPHA_STATES_PER_S} of the paper authors' "
         "alpha package, nearly all of it rendering two shadowed views through robosuite); >= 4.2 SE3 "
         f"trials/s (10x NVIDIA MimicGen's {MIMICGEN_TRIALS_PER_S:.2f} on robosuite 1.4.1 Stack, without "
-        "cameras, at its 93 % success); physics ratio <= 2; re-render diff <= 1."
+        "cameras, at its 93 % success); physics ratio <= 2; re-render diff <= 1.\n\n"
+        "Where the rendering time goes (Panda file, both 84x84 cameras, states/s, one core): each row leaves "
+        "one part of robosuite's visual setup out; the last column is the mean difference from the frames "
+        "as recorded (grey levels). Everything but the robot's and the pedestal's visual meshes renders at "
+        "the target rate; the meshes' faces are the cost, and the 1 % floor reflection draws them twice.\n\n"
+        + table(["render", "states / s", "mean diff"], breakdown)
     )
     bar_chart(
         "external_speed",
