@@ -138,6 +138,10 @@ def main() -> None:
         trials, elapsed, bare = timed_trials(r, attempts, episodes)
         wins = sum(t.success for t in trials)
         causes = Counter(t.cause for t in trials if not t.success)
+        # The same trials under MimicGen's rule (success at any step, the task need not hold at the end).
+        any_step = SE3Retarget(attempts, mode="attempts", require_final_success=False)
+        r_any = any_step.retargeter(episodes.without_frames())
+        wins_any = sum(r_any.attempt(0, i).success for i in range(attempts))
         rows.append(
             [
                 f"Stack, {robot} ({len(episodes)} demos)",
@@ -146,7 +150,7 @@ def main() -> None:
                 f"accepted)",
                 f"{cf['rendered_per_s']:.1f} ({faces // 1000}k mesh faces)",
                 f"{attempts / elapsed:.2f}",
-                f"{wins}/{attempts} ({100 * wins / attempts:.0f}%)",
+                f"{wins}/{attempts} ({100 * wins / attempts:.0f}%); at any step {wins_any}/{attempts}",
                 f"{elapsed / bare:.2f}",
                 f"{diff:.2f} ({diff_off_floor:.2f} off the floor)",
                 "; ".join(f"{c} x{n}" for c, n in causes.most_common()) or "-",
@@ -159,6 +163,7 @@ def main() -> None:
                 cf_rendered_states_per_s=cf["both_per_s"],
                 se3_trials_per_s=attempts / elapsed,
                 se3_success_rate=wins / attempts,
+                se3_success_rate_any_step=wins_any / attempts,
                 se3_physics_ratio_vs_bare=elapsed / bare,
                 rerender_mean_abs_diff=diff,
             )
@@ -174,7 +179,8 @@ def main() -> None:
         "faces, not the pixels.\n"
         f"- SE3Retarget: {attempts} attempted trials (seeds (0, i)), delta OSC_POSE actions executed by the "
         "library's operational-space controller on the file's torque-driven arm, success = the sources' end "
-        "configuration holding at the last state; no rendering. 'ours / bare physics' is the time of the "
+        "configuration holding at the last state (and, beside it, reached at any step: MimicGen's rule, "
+        "the same trials run again); no rendering. 'ours / bare physics' is the time of the "
         "trials over plain `mj_step` for the same number of control steps on the same model.\n"
         "- re-render: mean |re-render - recorded frame| over every 5th recorded state, both cameras, grey "
         "levels 0-255, posed one physics step back as robosuite 1.5 renders. The floor plane's uniform "
