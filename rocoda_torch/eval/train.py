@@ -35,6 +35,7 @@ from .registry import POLICIES
 CHECKPOINT_FORMAT = "rocoda-policy/1"
 SAMPLER_STREAM = 0x5A3
 INIT_STREAM = 0x1A1
+STEP_STREAM = 0x57E  # the policy's own draws in a training step (dropout, the CVAE's latent sample)
 LOG_EVERY = 50
 
 
@@ -229,7 +230,9 @@ def train(
 
     dataset = build_dataset(cfg, progress=progress)
     info = data_info(cfg, dataset)
-    with torch.random.fork_rng(devices=[]):
+    # The caller's RNG state is restored afterwards (CPU, and the GPU trained on).
+    gpus = [device.index or 0] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=gpus):
         torch.manual_seed(_seed(cfg.seed, INIT_STREAM))
         policy = build_policy(cfg, dataset).to(device)
         optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -275,6 +278,9 @@ def _loop(cfg, run, dataset, policy, optimizer, info, step, device, progress, st
             batch = _to(batch, device)
             for group in optimizer.param_groups:  # a function of the step alone: resumes exactly
                 group["lr"] = learning_rate(cfg, step)
+            # Dropout and the latent sample draw from torch's RNG: it is set from (seed, step) before each
+            # step, so that a run resumed in another process draws what the uninterrupted one would.
+            torch.manual_seed(_seed(cfg.seed, STEP_STREAM, step))
             loss, logs = policy.compute_loss(batch)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
