@@ -55,7 +55,13 @@ PROFILE = {
 }
 
 SE3 = {"name": "SE3Retarget"}
-CAUSAL = [{"name": "CausalResample", "num_per_episode": 1}, {"name": "CausalResample", "mode": "online"}]
+# Counterfactual episodes drawn once and cached (2 per SE3 demo), not online: on pick_place an online draw
+# settles each resampled partition in MuJoCo for every item, and the one DataLoader worker a 2-core
+# machine can spare then trains at 0.5 steps/s.
+CAUSAL = [{"name": "CausalResample", "num_per_episode": 2}]
+# Image policies use the spatial-softmax backbone: on pick_place's 10 demos, 3,000 steps from scratch,
+# it succeeded in 36 % of 50 rollouts where the grid backbone succeeded in 2 % (docs/results.md).
+IMAGE_BACKBONE = "keypoints"
 CROP = {"name": "ResizeCrop"}
 JITTER = {"name": "ColorJitter", "for_task": True}
 NOISE = {"name": "ProprioNoise", "std": 0.01}
@@ -129,11 +135,7 @@ TABLES: dict[str, dict] = {
         "variants": ["in_distribution"],
         "rows": {
             "gripper_factorised": [se3(), *CAUSAL],
-            "gripper_not_factorised": [
-                se3(),
-                {**CAUSAL[0], "gripper": False},
-                {**CAUSAL[1], "gripper": False},
-            ],
+            "gripper_not_factorised": [se3(), {**CAUSAL[0], "gripper": False}],
         },
     },
 }
@@ -141,6 +143,27 @@ TABLES: dict[str, dict] = {
 for _task in ("coffee", "three_piece_assembly"):
     TABLES[f"main_{_task}"] = {**TABLES["main"], "task": _task, "rows": dict(TABLES["main"]["rows"])}
 TABLES["scaling_coffee"] = {**TABLES["scaling"], "task": "coffee", "rows": dict(TABLES["scaling"]["rows"])}
+# Not the paper's: which image backbone learns at this budget (pick_place, in distribution). Each row sets
+# the backbone itself (`row_policy`), and SE3Retarget's action noise (MimicGen's 0.05) is varied once.
+TABLES["backbone"] = {
+    "task": "pick_place",
+    "cameras": ["agentview", "robot0_eye_in_hand"],
+    "variants": ["in_distribution"],
+    "rows": {
+        "grid_10": [],
+        "keypoints_10": [],
+        "grid_se3_200": [se3()],
+        "keypoints_se3_200": [se3()],
+        "keypoints_se3_200_no_noise": [{**se3(), "action_noise": 0.0}],
+    },
+    "row_policy": {
+        "grid_10": {"backbone": "grid"},
+        "keypoints_10": {"backbone": "keypoints"},
+        "grid_se3_200": {"backbone": "grid"},
+        "keypoints_se3_200": {"backbone": "keypoints"},
+        "keypoints_se3_200_no_noise": {"backbone": "keypoints"},
+    },
+}
 # The main table's rows for a low-dim policy (proprio and object poses, no cameras, so no visual rows):
 # at CPU scale the image policy barely grasps in 3,000 steps, the low-dim one learns the subtasks.
 TABLES["main_lowdim"] = {
@@ -243,9 +266,17 @@ def table_profile(name: str, profile: dict, args) -> dict:
     """The profile of one table: the shared one with the table's own settings (unless given on the
     command line)."""
     p = copy.deepcopy(profile)
-    for k, v in TABLES[name].get("profile", {}).items():
+    spec = TABLES[name]
+    for k, v in spec.get("profile", {}).items():
         if getattr(args, k, None) is None:
             p[k] = v
+    # What changed since a table's first records is part of its profile where it applies, so that records
+    # made before never mix with those made after.
+    if spec["cameras"]:
+        p["policy"]["backbone"] = IMAGE_BACKBONE
+    entries = [t for r in spec["rows"].values() for t in r]
+    if any(t["name"] == "CausalResample" and t.get("mode") != "online" for t in entries):
+        p["causal"] = {"mode": "episode", "num_per_episode": CAUSAL[0]["num_per_episode"]}
     return p
 
 
@@ -259,18 +290,21 @@ def row_config(table_name: str, row: str, seed: int, profile: dict, cache_dir: s
     if table_name == "transport" and row.endswith("_multi"):
         cameras = spec["multi_view"]
     pipeline = copy.deepcopy(spec["rows"][row])
+    online = any(t.get("mode") == "online" for t in pipeline)
     return TrainConfig.from_dict(
         {
             "source": {"task": spec["task"], "num_demos": profile["num_demos"], "seed": 0},
             "pipeline": pipeline,
             "cameras": list(cameras),
             "image_size": profile["image_size"],
-            "policy": dict(profile["policy"]),
+            "policy": {**profile["policy"], **spec.get("row_policy", {}).get(row, {})},
             "steps": profile["steps"],
             "batch_size": profile["batch_size"],
             "lr": profile["lr"],
             "num_workers": 1,
             "num_build_workers": 2,
+            # Rows whose states are fixed render their frames once (the same frames, fewer CPU minutes).
+            "frame_cache": bool(cameras) and not online,
             "checkpoint_every": max(100, profile["steps"] // 6),
             "seed": seed,
             "cache_dir": cache_dir,
@@ -420,11 +454,18 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
                     )
                 )
         prof = recs[0]["profile"]
+        backbone = "per-row" if "row_policy" in spec else prof["policy"].get("backbone", "grid")
+        if "causal" in prof:
+            backbone += f"; {prof['causal']['num_per_episode']} counterfactual episodes per demo, drawn once"
         parts.append(
             f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras']) or 'none: low-dim'})\n\n"
             f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
             f"{prof['steps']} steps of batch {prof['batch_size']}, "
-            + (f"{prof['image_size']} px images (backbone trained from scratch), " if spec["cameras"] else "")
+            + (
+                f"{prof['image_size']} px images ({backbone} backbone trained from scratch), "
+                if spec["cameras"]
+                else ""
+            )
             + f"{prof['rollouts']} rollouts per (row, seed)"
             + ". Success: task success at any step of the horizon; the last checkpoint.\n\n"
             + table(header, rows)

@@ -230,6 +230,10 @@ def test_config_errors_name_the_file_and_key(tmp_path):
     path.write_text("{not json")
     with pytest.raises(ConfigError, match="not a valid JSON file"):
         load_config(path)
+    online = {"name": "CausalResample", "mode": "online"}
+    path.write_text(json.dumps({"source": {"task": "pick_place"}, "pipeline": [online], "frame_cache": True}))
+    with pytest.raises(ConfigError, match=r"bad\.json: 'frame_cache' cannot serve an online CausalResample"):
+        load_config(path)
 
 
 @pytest.mark.parametrize(
@@ -284,3 +288,50 @@ def test_an_image_policy_trains_through_a_dataloader_with_workers(tmp_path):
         batch=1,
     )
     assert len(results.frames) == 5 and results.frames[0].shape == (32, 32, 3)
+
+
+def test_keypoint_backbone_reads_the_position_of_each_maps_peak():
+    """The spatial softmax's coordinates: x runs along columns, y along rows, -1 at the left / top edge."""
+    from rocoda_torch.eval.act import KeypointBackbone
+
+    backbone = KeypointBackbone(d_model=8, keypoints=3)
+    backbone.net = torch.nn.Identity()  # the maps are the input itself (after the fixed normalisation)
+    maps = torch.full((1, 3, 9, 17), 0.5)
+    peaks = [(0, 0), (4, 8), (8, 12)]  # (row, column) of each map's peak
+    for k, (r, c) in enumerate(peaks):
+        maps[0, k, r, c] = 100.0
+    xy = backbone.keypoints(maps)[0]
+    expected = [(-1 + 2 * c / 16, -1 + 2 * r / 8) for r, c in peaks]
+    assert torch.allclose(xy, torch.tensor(expected), atol=1e-4)
+
+
+def test_a_keypoint_image_policy_trains_on_a_frame_cache_and_acts(tmp_path):
+    cfg = small_config(
+        tmp_path,
+        cameras=["agentview", "robot0_eye_in_hand"],
+        image_size=32,
+        policy={"name": "act", "chunk": 8, "d_model": 32, "ff_dim": 64, "heads": 2, "backbone": "keypoints"},
+        steps=4,
+        batch_size=8,
+        num_workers=1,
+        checkpoint_every=4,
+        frame_cache=True,
+    )
+    summary = train(cfg, tmp_path / "kp", progress=False)
+    assert summary["steps"] == 4 and math.isfinite(summary["final_loss"])
+    dataset = build_dataset(cfg, progress=False)
+    assert dataset.frames_path is not None and dataset.frames_path.is_file()
+    ckpt = load_checkpoint(summary["checkpoint"])
+    assert ckpt["policy_config"]["backbone"] == "keypoints"
+    policy = policy_from_checkpoint(ckpt)
+    item = dataset.canonical_items([0, 1])
+    obs = {
+        "obs": {k: torch.stack([it["obs"][k] for it in item]) for k in policy.obs_keys},
+        "images": {c: torch.stack([it["images"][c] for it in item]) for c in policy.cameras},
+    }
+    assert policy.predict_chunk(obs).shape == (2, 8, 7)
+
+
+def test_an_unknown_backbone_is_refused():
+    with pytest.raises(ValueError, match="backbone must be one of"):
+        ACTPolicy(obs_keys=["a"], obs_dims={"a": 3}, action_dim=7, cameras=["c"], backbone="resnet")

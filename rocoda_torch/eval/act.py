@@ -48,6 +48,48 @@ class ConvBackbone(nn.Module):
         return self.net((images - 0.5) / 0.25)
 
 
+class KeypointBackbone(nn.Module):
+    """(N, 3, H, W) in [0, 1] -> (N, K, d_model): a spatial softmax over K learnt feature maps at a quarter
+    of the image's resolution gives each map's expected image position (x, y) in [-1, 1], embedded as one
+    token. Robomimic's choice for image policies trained from scratch: the positions a policy needs (where
+    the object and the gripper are) come out explicitly instead of being read from a coarse feature grid,
+    and are learnt from fewer samples."""
+
+    def __init__(self, d_model: int, width: int = 32, keypoints: int = 32) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(3, width, 5, stride=2, padding=2),
+            nn.GroupNorm(8, width),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(width, 2 * width, 3, stride=2, padding=1),
+            nn.GroupNorm(8, 2 * width),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(2 * width, 2 * width, 3, padding=1),
+            nn.GroupNorm(8, 2 * width),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(2 * width, keypoints, 1),
+        )
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.embed = nn.Linear(2, d_model)
+
+    def keypoints(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, K, 2): each feature map's expected (x, y), -1 at the left / top edge, +1 at the other."""
+        maps = self.net((images - 0.5) / 0.25)
+        n, k, h, w = maps.shape
+        weights = torch.softmax(maps.flatten(2) / self.log_temperature.exp(), -1).view(n, k, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, device=maps.device, dtype=maps.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=maps.device, dtype=maps.dtype)
+        x = (weights.sum(2) * xs).sum(-1)
+        y = (weights.sum(3) * ys).sum(-1)
+        return torch.stack((x, y), -1)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.embed(self.keypoints(images))
+
+
+BACKBONES = ("grid", "keypoints")
+
+
 def feature_grid(image_size: Sequence[int]) -> tuple[int, int]:
     h, w = image_size
     for _ in range(4):
@@ -77,11 +119,15 @@ class ACTPolicy(Policy):
         dropout: float = 0.1,
         kl_weight: float = 10.0,
         backbone_width: int = 32,
+        backbone: str = "grid",
+        keypoints: int = 32,
         obs_horizon: int = 1,
     ) -> None:
         super().__init__(obs_keys=obs_keys, cameras=cameras, chunk=chunk, obs_horizon=obs_horizon)
         if not obs_keys and not cameras:
             raise ValueError("ACTPolicy needs at least one low-dim key or camera")
+        if backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {list(BACKBONES)}, got {backbone!r}")
         self._config = {
             "obs_keys": list(obs_keys),
             "obs_dims": {k: int(obs_dims[k]) for k in obs_keys},
@@ -99,6 +145,8 @@ class ACTPolicy(Policy):
             "dropout": dropout,
             "kl_weight": kl_weight,
             "backbone_width": backbone_width,
+            "backbone": backbone,
+            "keypoints": int(keypoints),
             "obs_horizon": obs_horizon,
         }
         self.action_dim = int(action_dim)
@@ -126,9 +174,14 @@ class ACTPolicy(Policy):
         self.key_in = nn.ModuleDict({_mod(k): nn.Linear(dims[k], d_model) for k in self.obs_keys})
         self.token_type = nn.Parameter(torch.zeros(1, 1 + len(self.obs_keys), d_model))
         if self.cameras:
-            self.backbone = ConvBackbone(d_model, backbone_width)
-            gh, gw = feature_grid(image_size)
-            self.image_pos = nn.Parameter(torch.zeros(1, len(self.cameras), gh * gw, d_model))
+            if backbone == "grid":
+                self.backbone = ConvBackbone(d_model, backbone_width)
+                gh, gw = feature_grid(image_size)
+                per_camera = gh * gw
+            else:
+                self.backbone = KeypointBackbone(d_model, backbone_width, keypoints)
+                per_camera = keypoints
+            self.image_pos = nn.Parameter(torch.zeros(1, len(self.cameras), per_camera, d_model))
         self.encoder = layer_stack(enc_layers)
         dec_layer = nn.TransformerDecoderLayer(
             d_model, heads, ff_dim, dropout, batch_first=True, norm_first=True
@@ -162,8 +215,10 @@ class ACTPolicy(Policy):
         if self.cameras:
             frames = torch.stack([batch["images"][c][:, -1] for c in self.cameras], 1)  # (B, C, 3, H, W)
             b, c = frames.shape[:2]
-            feats = self.backbone(frames.flatten(0, 1).float())  # (B*C, d, h, w)
-            feats = feats.flatten(2).transpose(1, 2).unflatten(0, (b, c))  # (B, C, h*w, d)
+            feats = self.backbone(frames.flatten(0, 1).float())  # (B*C, d, h, w) or (B*C, K, d)
+            if feats.dim() == 4:
+                feats = feats.flatten(2).transpose(1, 2)
+            feats = feats.unflatten(0, (b, c))  # (B, C, tokens, d)
             if feats.shape[2] != self.image_pos.shape[2]:
                 raise ValueError(
                     f"images of {tuple(frames.shape[-2:])} px give {feats.shape[2]} feature tokens; the "
@@ -220,4 +275,4 @@ def _mod(key: str) -> str:
     return key.replace(".", "_")
 
 
-__all__ = ["ACTPolicy", "ConvBackbone"]
+__all__ = ["BACKBONES", "ACTPolicy", "ConvBackbone", "KeypointBackbone"]

@@ -61,6 +61,9 @@ class TrainConfig:
     grad_clip: float = 10.0
     num_workers: int = 1
     num_build_workers: int = 1
+    # Render every frame once into the Dataset's frame cache instead of in the DataLoader workers at every
+    # step (the same frames; not with an online CausalResample, whose frames are new for every item).
+    frame_cache: bool = False
     seed: int = 0
     checkpoint_every: int = 1000
     device: str = "cpu"
@@ -103,6 +106,13 @@ class TrainConfig:
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"{w}: {key!r} must be a positive integer, got {value!r}")
+        if not isinstance(self.frame_cache, bool):
+            raise ConfigError(f"{w}: 'frame_cache' must be true or false, got {self.frame_cache!r}")
+        if self.frame_cache and any(isinstance(e, dict) and e.get("mode") == "online" for e in self.pipeline):
+            raise ConfigError(
+                f"{w}: 'frame_cache' cannot serve an online CausalResample (its frames are new for every "
+                f"item): set it to false"
+            )
         for key in ("num_workers", "num_build_workers"):
             value = getattr(self, key)
             if not isinstance(value, int) or value < 0:

@@ -115,6 +115,7 @@ def build_dataset(cfg: TrainConfig, *, progress: bool = True) -> AugmentedDemoDa
         seed=cfg.seed,
         cache_dir=cache_root(cfg),
         num_build_workers=cfg.num_build_workers,
+        frame_cache=cfg.frame_cache and bool(cfg.cameras),
         progress=progress,
     )
 
