@@ -103,6 +103,19 @@ def test_a_run_folder_of_another_config_is_refused(tmp_path, trained):
         train(other, run, progress=False)
 
 
+def test_a_run_folder_written_before_a_config_key_existed_resumes(tmp_path, trained):
+    import shutil
+
+    run, _ = trained
+    old = tmp_path / "old_run"
+    shutil.copytree(run, old)
+    stored = json.loads((old / "config.json").read_text())
+    del stored["frame_cache"]  # a key added since: its default is what the old run did
+    (old / "config.json").write_text(json.dumps(stored))
+    summary = train(small_config(run.parent), old, progress=False)
+    assert summary["steps"] == 40
+
+
 def test_eval_command_reports_a_success_rate_and_the_same_seed_gives_the_same_result(trained, capsys):
     run, _ = trained
     ckpt = str(run / "checkpoints" / "step_0000040.pt")

@@ -155,6 +155,16 @@ def data_info(cfg: TrainConfig, dataset: AugmentedDemoDataset) -> dict[str, Any]
     }
 
 
+def _same_config(path: Path, cfg: TrainConfig) -> bool:
+    """Whether a run folder's config.json is `cfg`, keys added since it was written taking their defaults
+    (a run started before a key existed resumes)."""
+    try:
+        stored = TrainConfig.from_dict(json.loads(path.read_text()), where=str(path))
+    except (ConfigError, ValueError):
+        return False
+    return stored.to_dict() == cfg.to_dict()
+
+
 def checkpoints(run_dir: Path) -> list[Path]:
     return sorted((run_dir / "checkpoints").glob("step_*.pt"))
 
@@ -221,7 +231,7 @@ def train(
     run.mkdir(parents=True, exist_ok=True)
     config_path = run / "config.json"
     mine = json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
-    if config_path.exists() and config_path.read_text() != mine:
+    if config_path.exists() and not _same_config(config_path, cfg):
         raise ConfigError(f"{run}: holds a run of a different config (its config.json); choose another --out")
     if not config_path.exists():
         tmp = config_path.with_name(f".config.json.partial-{os.getpid()}")
