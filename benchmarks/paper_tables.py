@@ -455,8 +455,6 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
                 )
         prof = recs[0]["profile"]
         backbone = "per-row" if "row_policy" in spec else prof["policy"].get("backbone", "grid")
-        if "causal" in prof:
-            backbone += f"; {prof['causal']['num_per_episode']} counterfactual episodes per demo, drawn once"
         parts.append(
             f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras']) or 'none: low-dim'})\n\n"
             f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
@@ -464,6 +462,11 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             + (
                 f"{prof['image_size']} px images ({backbone} backbone trained from scratch), "
                 if spec["cameras"]
+                else ""
+            )
+            + (
+                f"{prof['causal']['num_per_episode']} counterfactual episodes per demo drawn once, "
+                if "causal" in prof
                 else ""
             )
             + f"{prof['rollouts']} rollouts per (row, seed)"
