@@ -345,6 +345,51 @@ def test_a_keypoint_image_policy_trains_on_a_frame_cache_and_acts(tmp_path):
     assert policy.predict_chunk(obs).shape == (2, 8, 7)
 
 
+def test_per_camera_keypoint_tokens_give_one_token_a_camera_and_train_the_backbone():
+    """`keypoint_tokens="per_camera"`: the encoder sees [z, one token per key, one per camera], and the loss
+    reaches the convolutions through the flattened keypoints."""
+    keys = {"robot0_eef_pos": 3, "robot0_gripper_qpos": 2}
+    cams = ["agentview", "robot0_eye_in_hand"]
+    policy = ACTPolicy(
+        obs_keys=list(keys),
+        obs_dims=keys,
+        action_dim=7,
+        cameras=cams,
+        image_size=(32, 32),
+        chunk=4,
+        d_model=32,
+        ff_dim=64,
+        heads=2,
+        backbone="keypoints",
+        keypoints=5,
+        keypoint_tokens="per_camera",
+    )
+    gen = torch.Generator().manual_seed(0)
+    b = 3
+    batch = {
+        "obs": {k: torch.randn(b, 1, d, generator=gen) for k, d in keys.items()},
+        "images": {c: torch.rand(b, 1, 3, 32, 32, generator=gen) for c in cams},
+        "actions": torch.randn(b, 4, 7, generator=gen),
+        "action_is_pad": torch.zeros(b, 4, dtype=torch.bool),
+    }
+    context = policy._context(batch, torch.zeros(b, policy.latent_dim))
+    assert context.shape == (b, 1 + len(keys) + len(cams), 32)
+    loss, _ = policy.compute_loss(batch)
+    loss.backward()
+    first_conv = policy.backbone.net[0].weight
+    assert first_conv.grad is not None and float(first_conv.grad.abs().sum()) > 0
+    assert policy.predict_chunk(batch).shape == (b, 4, 7)
+    with pytest.raises(ValueError, match="keypoint tokens must be one of"):
+        ACTPolicy(
+            obs_keys=["a"],
+            obs_dims={"a": 3},
+            action_dim=7,
+            cameras=["c"],
+            backbone="keypoints",
+            keypoint_tokens="per_pixel",
+        )
+
+
 def test_an_unknown_backbone_is_refused():
     with pytest.raises(ValueError, match="backbone must be one of"):
         ACTPolicy(obs_keys=["a"], obs_dims={"a": 3}, action_dim=7, cameras=["c"], backbone="resnet")

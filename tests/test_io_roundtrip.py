@@ -335,3 +335,25 @@ def test_writer_refuses_an_empty_set(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="no episodes"):
         write_robomimic(EpisodeSet([]), target)
     assert not target.exists()
+
+
+@pytest.mark.parametrize("layout", ["one_row_chunks", "gzip", "contiguous"])
+def test_read_rows_matches_numpy_indexing_on_every_layout(tmp_path, layout):
+    """The frame cache's row reader: any order, repeats, and the same answer as numpy on every storage
+    layout (one uncompressed row per chunk takes the direct path, the others h5py's)."""
+    from rocoda_torch.io.h5cache import read_rows
+
+    data = np.random.default_rng(3).integers(0, 256, (40, 6, 5, 3), dtype=np.uint8)
+    options = {
+        "one_row_chunks": {"chunks": (1, 6, 5, 3)},
+        "gzip": {"chunks": (4, 6, 5, 3), "compression": "gzip"},
+        "contiguous": {},
+    }[layout]
+    with h5py.File(tmp_path / "f.hdf5", "w") as f:
+        f.create_dataset("frames", data=data, **options)
+    rows = np.array([7, 3, 39, 3, 0, 7, 21])
+    with h5py.File(tmp_path / "f.hdf5", "r") as f:
+        assert np.array_equal(read_rows(f["frames"], rows), data[rows])
+        if layout == "one_row_chunks":
+            with pytest.raises(IndexError, match="row 40 is outside /frames of 40 rows"):
+                read_rows(f["frames"], [1, 40])

@@ -25,7 +25,7 @@ from torchvision import tv_tensors
 from ..backends import Backend
 from ..causal.output import SEGMENT_KEY
 from ..episodes import EpisodeSet, fingerprint
-from ..io.h5cache import open_readonly
+from ..io.h5cache import open_readonly, read_rows
 from ..io.robomimic import read_robomimic
 from ..progress import Progress
 from ..sim.boundary import SimOptions, make_env
@@ -438,8 +438,7 @@ class AugmentedDemoDataset(Dataset):
     def _images(self, env: ControlledEnv, states: np.ndarray, camera: str, rows: np.ndarray) -> torch.Tensor:
         """(frames, 3, H, W) float32 in [0, 1] of `camera` at `states` (rows of the frame cache, if on)."""
         if self.frames_path is not None:
-            unique, inverse = np.unique(rows, return_inverse=True)  # h5py reads increasing, distinct rows
-            frames = open_readonly(str(self.frames_path))[f"frames/{camera}"][unique][inverse]
+            frames = read_rows(open_readonly(str(self.frames_path))[f"frames/{camera}"], rows)
         else:
             # Rendered into one reused buffer: the float copy below is the batch's only image allocation.
             frames = self._frame_buffer(len(states))

@@ -53,10 +53,18 @@ class KeypointBackbone(nn.Module):
     of the image's resolution gives each map's expected image position (x, y) in [-1, 1], embedded as one
     token. Robomimic's choice for image policies trained from scratch: the positions a policy needs (where
     the object and the gripper are) come out explicitly instead of being read from a coarse feature grid,
-    and are learnt from fewer samples."""
+    and are learnt from fewer samples.
 
-    def __init__(self, d_model: int, width: int = 32, keypoints: int = 32) -> None:
+    `tokens="per_camera"` embeds a camera's K positions together as one token (robomimic's flat feature
+    vector): the transformer then sees 1 token a camera instead of K, which is most of a CPU step's cost."""
+
+    def __init__(
+        self, d_model: int, width: int = 32, keypoints: int = 32, tokens: str = "per_keypoint"
+    ) -> None:
         super().__init__()
+        if tokens not in KEYPOINT_TOKENS:
+            raise ValueError(f"keypoint tokens must be one of {list(KEYPOINT_TOKENS)}, got {tokens!r}")
+        self.tokens = tokens
         self.net = nn.Sequential(
             nn.Conv2d(3, width, 5, stride=2, padding=2),
             nn.GroupNorm(8, width),
@@ -70,7 +78,11 @@ class KeypointBackbone(nn.Module):
             nn.Conv2d(2 * width, keypoints, 1),
         )
         self.log_temperature = nn.Parameter(torch.zeros(()))
-        self.embed = nn.Linear(2, d_model)
+        self.embed = nn.Linear(2 if tokens == "per_keypoint" else 2 * keypoints, d_model)
+
+    @property
+    def tokens_per_image(self) -> int:
+        return self.net[-1].out_channels if self.tokens == "per_keypoint" else 1
 
     def keypoints(self, images: torch.Tensor) -> torch.Tensor:
         """(N, K, 2): each feature map's expected (x, y), -1 at the left / top edge, +1 at the other."""
@@ -84,10 +96,15 @@ class KeypointBackbone(nn.Module):
         return torch.stack((x, y), -1)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.embed(self.keypoints(images))
+        """(N, K, d_model) per keypoint, (N, 1, d_model) per camera."""
+        points = self.keypoints(images)
+        if self.tokens == "per_camera":
+            return self.embed(points.flatten(1))[:, None]
+        return self.embed(points)
 
 
 BACKBONES = ("grid", "keypoints")
+KEYPOINT_TOKENS = ("per_keypoint", "per_camera")
 
 
 def feature_grid(image_size: Sequence[int]) -> tuple[int, int]:
@@ -121,6 +138,7 @@ class ACTPolicy(Policy):
         backbone_width: int = 32,
         backbone: str = "grid",
         keypoints: int = 32,
+        keypoint_tokens: str = "per_keypoint",
         obs_horizon: int = 1,
     ) -> None:
         super().__init__(obs_keys=obs_keys, cameras=cameras, chunk=chunk, obs_horizon=obs_horizon)
@@ -147,6 +165,7 @@ class ACTPolicy(Policy):
             "backbone_width": backbone_width,
             "backbone": backbone,
             "keypoints": int(keypoints),
+            "keypoint_tokens": keypoint_tokens,
             "obs_horizon": obs_horizon,
         }
         self.action_dim = int(action_dim)
@@ -179,8 +198,8 @@ class ACTPolicy(Policy):
                 gh, gw = feature_grid(image_size)
                 per_camera = gh * gw
             else:
-                self.backbone = KeypointBackbone(d_model, backbone_width, keypoints)
-                per_camera = keypoints
+                self.backbone = KeypointBackbone(d_model, backbone_width, keypoints, keypoint_tokens)
+                per_camera = self.backbone.tokens_per_image
             self.image_pos = nn.Parameter(torch.zeros(1, len(self.cameras), per_camera, d_model))
         self.encoder = layer_stack(enc_layers)
         dec_layer = nn.TransformerDecoderLayer(
@@ -275,4 +294,4 @@ def _mod(key: str) -> str:
     return key.replace(".", "_")
 
 
-__all__ = ["BACKBONES", "ACTPolicy", "ConvBackbone", "KeypointBackbone"]
+__all__ = ["BACKBONES", "KEYPOINT_TOKENS", "ACTPolicy", "ConvBackbone", "KeypointBackbone"]
