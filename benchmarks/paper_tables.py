@@ -59,9 +59,10 @@ SE3 = {"name": "SE3Retarget"}
 # settles each resampled partition in MuJoCo for every item, and the one DataLoader worker a 2-core
 # machine can spare then trains at 0.5 steps/s.
 CAUSAL = [{"name": "CausalResample", "num_per_episode": 2}]
-# Image policies use the spatial-softmax backbone: on pick_place's 10 demos, 3,000 steps from scratch,
-# it succeeded in 36 % of 50 rollouts where the grid backbone succeeded in 2 % (docs/results.md).
-IMAGE_BACKBONE = "keypoints"
+# Image policies: the spatial-softmax backbone (on pick_place's 10 demos, 3,000 steps from scratch, 36 % of
+# 50 rollouts where the grid backbone had 2 %), one token per camera and 6,000 steps: at the cost of 3,000
+# steps with one token per keypoint, the 200 SE3 demos were learnt (44 % instead of 2 %; docs/results.md).
+IMAGE_PROFILE = {"steps": 6000, "policy": {"backbone": "keypoints", "keypoint_tokens": "per_camera"}}
 CROP = {"name": "ResizeCrop"}
 JITTER = {"name": "ColorJitter", "for_task": True}
 NOISE = {"name": "ProprioNoise", "std": 0.01}
@@ -149,19 +150,24 @@ TABLES["backbone"] = {
     "task": "pick_place",
     "cameras": ["agentview", "robot0_eye_in_hand"],
     "variants": ["in_distribution"],
+    "profile": {"steps": 3000},
     "rows": {
         "grid_10": [],
         "keypoints_10": [],
         "grid_se3_200": [se3()],
         "keypoints_se3_200": [se3()],
         "keypoints_se3_200_no_noise": [{**se3(), "action_noise": 0.0}],
+        "keypoints_per_camera_10": [],
+        "keypoints_per_camera_se3_200": [se3()],
     },
     "row_policy": {
         "grid_10": {"backbone": "grid"},
-        "keypoints_10": {"backbone": "keypoints"},
+        "keypoints_10": {"backbone": "keypoints", "keypoint_tokens": "per_keypoint"},
         "grid_se3_200": {"backbone": "grid"},
-        "keypoints_se3_200": {"backbone": "keypoints"},
-        "keypoints_se3_200_no_noise": {"backbone": "keypoints"},
+        "keypoints_se3_200": {"backbone": "keypoints", "keypoint_tokens": "per_keypoint"},
+        "keypoints_se3_200_no_noise": {"backbone": "keypoints", "keypoint_tokens": "per_keypoint"},
+        "keypoints_per_camera_10": {"backbone": "keypoints", "keypoint_tokens": "per_camera"},
+        "keypoints_per_camera_se3_200": {"backbone": "keypoints", "keypoint_tokens": "per_camera"},
     },
 }
 # The main table's rows for a low-dim policy (proprio and object poses, no cameras, so no visual rows):
@@ -178,7 +184,11 @@ TABLES["main_lowdim"] = {
         "rocoda_wo_visual": [se3(), *CAUSAL, NOISE],
     },
 }
-PAPER_MAIN_LOWDIM = "main"  # its rows are compared with the image table's paper numbers
+# The re-grasping comparison with the low-dim policy: it reaches the first grasp often enough at this budget
+# for missed grasps, and what follows them, to be counted.
+TABLES["regrasp_lowdim"] = {**TABLES["regrasp"], "cameras": [], "profile": {"steps": 6000}}
+# The scaling table with the low-dim policy, the same 6,000 steps at every dataset size.
+TABLES["scaling_lowdim"] = {**TABLES["scaling"], "cameras": [], "profile": {"steps": 6000}}
 
 # Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half
 # of 50 in-distribution rollouts (the issue's bar; lerobot's ACT: 18 of 30 on the same kind of data).
@@ -267,13 +277,15 @@ def table_profile(name: str, profile: dict, args) -> dict:
     command line)."""
     p = copy.deepcopy(profile)
     spec = TABLES[name]
-    for k, v in spec.get("profile", {}).items():
-        if getattr(args, k, None) is None:
-            p[k] = v
     # What changed since a table's first records is part of its profile where it applies, so that records
     # made before never mix with those made after.
     if spec["cameras"]:
-        p["policy"]["backbone"] = IMAGE_BACKBONE
+        p["policy"].update(IMAGE_PROFILE["policy"])
+        if args.steps is None:
+            p["steps"] = IMAGE_PROFILE["steps"]
+    for k, v in spec.get("profile", {}).items():
+        if getattr(args, k, None) is None:
+            p[k] = v
     entries = [t for r in spec["rows"].values() for t in r]
     if any(t["name"] == "CausalResample" and t.get("mode") != "online" for t in entries):
         p["causal"] = {"mode": "episode", "num_per_episode": CAUSAL[0]["num_per_episode"]}
@@ -455,6 +467,9 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
                 )
         prof = recs[0]["profile"]
         backbone = "per-row" if "row_policy" in spec else prof["policy"].get("backbone", "grid")
+        if backbone == "keypoints":
+            per = prof["policy"].get("keypoint_tokens", "per_keypoint").replace("per_", "")
+            backbone += f", one token per {per}"
         parts.append(
             f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras']) or 'none: low-dim'})\n\n"
             f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
@@ -485,8 +500,8 @@ def _signal_pct(records: list[dict], signal: str) -> float:
 
 def _paper(name: str, row: str) -> str:
     base = row.rsplit("_", 1)[0] if name == "transport" else row
-    if name == "main_lowdim":
-        name = PAPER_MAIN_LOWDIM
+    if name.endswith("_lowdim"):  # compared with the image table's paper numbers
+        name = name.removesuffix("_lowdim")
     value = PAPER.get(name, {}).get(base)
     if value is None:
         return "-"
