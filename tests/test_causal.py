@@ -279,3 +279,39 @@ def test_online_windows_are_seeded_validated_and_coherent(stack):
     for w in draws:
         path = w[:, 1 + red.start : 1 + red.start + 3]
         assert np.linalg.norm(np.diff(path, axis=0), axis=1).max() < 0.01  # red rests: no jumps in the stack
+
+
+def test_donors_per_source_bounds_where_partitions_come_from(stack):
+    """With `donors_per_source=2`, every resampled cube in every counterfactual sits where one of the
+    source's two donors had it (checked against the recorded demos' states, not the sampler's
+    bookkeeping); the two sets agree between bindings; and the settles an online draw can need shrink to
+    2 donors per (source, segment, partition)."""
+    limited = CausalResample(num_per_episode=2, donors_per_source=2)
+    out, _ = limited.generate(stack, seed=3)
+    sampler = limited.bound.sampler
+    again = CausalResample(num_per_episode=2, donors_per_source=2).prepare(stack).bound.sampler
+    env = make_env(stack)
+    cubes = {c: env.scene.object_qpos_slice(c) for c in ("cube_red", "cube_blue")}
+    moved_somewhere = 0
+    for ep in out:
+        source = ep.name.rsplit("_cf", 1)[0]
+        donors = sampler.donors(source)
+        assert len(donors) == 2 and source not in donors and donors == again.donors(source)
+        src = np.asarray(stack[source].states)
+        states = np.asarray(ep.states)
+        for sl in cubes.values():
+            cols = slice(1 + sl.start, 1 + sl.start + 3)
+            for t in np.flatnonzero(np.abs(states[:, cols] - src[:, cols]).max(1) > 1e-9):
+                owners = [
+                    n
+                    for n in stack.names
+                    if np.abs(np.asarray(stack[n].states)[:, cols] - states[t, cols]).max(1).min() < 1e-9
+                ]
+                assert owners and set(owners) <= set(donors), (ep.name, t, owners, donors)
+                moved_somewhere += 1
+    assert moved_somewhere > 0
+    every = CausalResample(num_per_episode=2).prepare(stack).bound.sampler
+    assert len(sampler.settle_keys()) * (len(stack) - 1) == len(every.settle_keys()) * 2
+    assert "donors_per_source" not in CausalResample().config()  # caches made before stay valid
+    with pytest.raises(ValueError, match="donors_per_source must be a positive integer or None, got 0"):
+        CausalResample(donors_per_source=0)

@@ -12,7 +12,7 @@ import torch
 
 from rocoda_torch.cli import main
 from rocoda_torch.eval import ACTPolicy, TemporalEnsembler, TrainConfig
-from rocoda_torch.eval.config import ConfigError, load_config
+from rocoda_torch.eval.config import ConfigError, build_pipeline, load_config
 from rocoda_torch.eval.rollout import ROLLOUT_STREAM, run_rollouts
 from rocoda_torch.eval.train import build_dataset, load_checkpoint, policy_from_checkpoint, train
 from rocoda_torch.sim.record import episode_rng
@@ -247,6 +247,12 @@ def test_config_errors_name_the_file_and_key(tmp_path):
     path.write_text(json.dumps({"source": {"task": "pick_place"}, "pipeline": [online], "frame_cache": True}))
     with pytest.raises(ConfigError, match=r"bad\.json: 'frame_cache' cannot serve an online CausalResample"):
         load_config(path)
+    bad_donors = {"name": "CausalResample", "donors_per_source": 0}
+    path.write_text(json.dumps({"source": {"task": "pick_place"}, "pipeline": [bad_donors]}))
+    with pytest.raises(
+        ConfigError, match=r"bad\.json: pipeline entry CausalResample: donors_per_source must"
+    ):
+        build_pipeline(load_config(path))
 
 
 @pytest.mark.parametrize(

@@ -10,6 +10,7 @@ own boundary. The arms' states (and anything that depends on them) are never cha
 from __future__ import annotations
 
 import itertools
+import zlib
 from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -131,6 +132,7 @@ class CounterfactualSampler:
         validator: CounterfactualValidator | None,
         *,
         max_draws: int = 8,
+        donors_per_source: int | None = None,
         coherent: bool = True,
         gripper: bool = False,
         settle_cache: dict | None = None,
@@ -138,7 +140,8 @@ class CounterfactualSampler:
         """`validator=None` accepts every draw unchecked; `coherent=False` draws every step's partitions
         afresh (both together: the CoDA baseline). `gripper`: in joint segments where an arm touches no
         object, its finger opening is taken from another demo's same segment too (the paper's gripper
-        factorisation), validated to add no contact of the arm."""
+        factorisation), validated to add no contact of the arm. `donors_per_source`: the most donors
+        each source draws from (`donors(source)`), None for all the others."""
         self.graphs, self.scene, self.validator, self.max_draws = graphs, scene, validator, max_draws
         self.coherent = coherent
         self.gripper = gripper
@@ -149,6 +152,7 @@ class CounterfactualSampler:
                 + (f"\n{phases.report()}" if phases.excluded else "")
             )
         self.states = {n: np.asarray(episodes[n].states, dtype=np.float64) for n in self.names}
+        self._donors = {n: _donor_set(n, self.names, donors_per_source) for n in self.names}
         self.segments = {n: joint_segments(phases.labels(n)) for n in self.names}
         self.frame_segment = {n: _frame_index(segs) for n, segs in self.segments.items()}
         self.by_key = {n: {(s.phases, s.occurrence): s for s in segs} for n, segs in self.segments.items()}
@@ -186,6 +190,10 @@ class CounterfactualSampler:
         self._settle_cache: dict[tuple[str, int, Partition, str], Verdict] = (
             {} if settle_cache is None else settle_cache
         )
+
+    def donors(self, source: str) -> list[str]:
+        """The demos `source` may take partitions and finger openings from, in the comparable order."""
+        return list(self._donors[source])
 
     # ---- alignment -----------------------------------------------------------------------------------
     def donor_frames(self, source: str, frames: np.ndarray, donor: str) -> np.ndarray | None:
@@ -255,7 +263,7 @@ class CounterfactualSampler:
         at any of these source steps, the finger opening of a donor at the same progress, kept only if it
         gives the arm no contact that the counterfactual did not already have."""
         rows = cf.frames[lo:hi]
-        others = [n for n in self.names if n != cf.source]
+        others = self.donors(cf.source)
         for arm, idx in self._fingers.items():
             if not self._free[cf.source][arm][rows].all():
                 continue
@@ -300,7 +308,7 @@ class CounterfactualSampler:
         rows = cf.frames[lo:hi]
         chosen: dict[Partition, str] = {}
         order = rng.permutation(len(partitions))
-        others = [n for n in self.names if n != cf.source]
+        others = self.donors(cf.source)
         for k, p in enumerate(partitions[i] for i in order):
             candidates = [others[i] for i in rng.permutation(len(others))]
             if prefer and p in prefer:  # the donor this partition had in the previous segment goes first
@@ -380,7 +388,7 @@ class CounterfactualSampler:
         for source in self.names:
             for i, seg in enumerate(self.segments[source]):
                 for p in self.graphs.resampleable([seg.phases]):
-                    keys += [(source, i, p, d) for d in self.names if d != source]
+                    keys += [(source, i, p, d) for d in self._donors[source]]
         return keys
 
     def precompute_settles(self, limit: int) -> int:
@@ -412,6 +420,17 @@ class CounterfactualSampler:
             if moved <= self.validator.settle_tol:
                 out.append(name)
         return out
+
+
+def _donor_set(source: str, names: Sequence[str], limit: int | None) -> tuple[str, ...]:
+    """The other comparable demos, or `limit` of them chosen by a stable hash of the source's name (the
+    same set in every process, whatever the draw's seed), in the comparable order."""
+    others = [n for n in names if n != source]
+    if limit is None or limit >= len(others):
+        return tuple(others)
+    rng = np.random.default_rng([zlib.crc32(source.encode()), len(names), limit])
+    picked = set(rng.choice(len(others), size=limit, replace=False).tolist())
+    return tuple(n for i, n in enumerate(others) if i in picked)
 
 
 def _frame_index(segments: list[Segment]) -> np.ndarray:

@@ -169,7 +169,7 @@ def build_transform(entry: dict[str, Any], task: str | None, where: str = "<conf
                 raise ConfigError(f"{where}: ColorJitter 'for_task' needs a built-in task source")
             return T.ColorJitter.for_task(task, **kwargs)
         return cls(**kwargs)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: pipeline entry {entry['name']}: {exc}") from None
 
 

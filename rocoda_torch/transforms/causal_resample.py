@@ -53,6 +53,7 @@ class CausalResample:
         settle_steps: int = 40,
         settle_tol: float = 3e-3,
         max_draws: int = 8,
+        donors_per_source: int | None = None,
         include_sources: bool = True,
         sim: SimOptions | None = None,
         validate: bool = True,
@@ -65,7 +66,13 @@ class CausalResample:
         interpenetrate and jump from step to step. Either switch alone is for ablations. `gripper`: the
         paper's gripper factorisation, on by default (not in the CoDA baseline): where an arm touches no
         object for a whole joint segment, its finger opening comes from another demo's same segment too,
-        validated to add no contact; its joints and the actions stay the source's."""
+        validated to add no contact; its joints and the actions stay the source's.
+
+        `donors_per_source`: each source demo takes its partitions from a fixed set of at most this many
+        other demos (the same set in every process and epoch), instead of from all of them. An online draw
+        settles each (source segment, partition, donor) it meets in MuJoCo once; with hundreds of demos
+        nearly every item meets a new one, while with a bounded set they number at most sources x segments
+        x partitions x `donors_per_source` and are settled once, up front where few enough."""
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
         if num_per_episode < 1:
@@ -80,6 +87,15 @@ class CausalResample:
         self.settle_steps = settle_steps
         self.settle_tol = settle_tol
         self.max_draws = max_draws
+        if donors_per_source is not None and (
+            isinstance(donors_per_source, bool)
+            or not isinstance(donors_per_source, int)
+            or donors_per_source < 1
+        ):
+            raise ValueError(
+                f"donors_per_source must be a positive integer or None, got {donors_per_source!r}"
+            )
+        self.donors_per_source = donors_per_source
         # In a Dataset, the counterfactuals are added to the episodes they were drawn from.
         self.keeps_sources = include_sources
         self.sim = sim  # how to build the simulator of a recorded dataset (asset roots, overrides)
@@ -116,6 +132,8 @@ class CausalResample:
             "coherent": self.coherent,
             "gripper": self.gripper,
             "sim": None if self.sim is None else self.sim.config(),
+            # Only when set: the caches made before the option existed stay valid.
+            **({} if self.donors_per_source is None else {"donors_per_source": self.donors_per_source}),
         }
 
     def __getstate__(self) -> dict[str, Any]:
@@ -303,6 +321,7 @@ class _Bound:
             self.env.scene,
             validator if t.validate else None,
             max_draws=t.max_draws,
+            donors_per_source=t.donors_per_source,
             coherent=t.coherent,
             gripper=t.gripper and t.coherent and t.validate,
             settle_cache=t._settles,
