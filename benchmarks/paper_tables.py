@@ -467,15 +467,16 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
                 )
         prof = recs[0]["profile"]
         backbone = "per-row" if "row_policy" in spec else prof["policy"].get("backbone", "grid")
-        if backbone == "keypoints":
+        backbone += " backbone"
+        if backbone == "keypoints backbone":
             per = prof["policy"].get("keypoint_tokens", "per_keypoint").replace("per_", "")
-            backbone += f", one token per {per}"
+            backbone += f", one token per {per},"
         parts.append(
             f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras']) or 'none: low-dim'})\n\n"
             f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
             f"{prof['steps']} steps of batch {prof['batch_size']}, "
             + (
-                f"{prof['image_size']} px images ({backbone} backbone trained from scratch), "
+                f"{prof['image_size']} px images ({backbone} trained from scratch), "
                 if spec["cameras"]
                 else ""
             )

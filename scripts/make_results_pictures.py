@@ -1,7 +1,7 @@
 """The rollout pictures of docs/results.md: for each table in the results store, the first rollout of the
-first seed of every row (the strip `rocoda eval` saved beside the run), labelled with the row's success
-rate and its subtasks. Writes docs/images/paper_rollouts_<table>.png. Needs the run folders the records
-point at (on the machine that ran them)."""
+first seed of every row on the table's latest profile (the strip `rocoda eval` saved beside the run),
+labelled with the row's success rate and its subtasks. Writes docs/images/paper_rollouts_<table>.png.
+Needs the run folders the records point at (on the machine that ran them)."""
 
 from __future__ import annotations
 
@@ -27,6 +27,8 @@ def main() -> None:
     for r in records:
         tables.setdefault(r["table"], []).append(r)
     for table, recs in tables.items():
+        latest = recs[-1]["profile_digest"]  # as the report: a table's latest profile only
+        recs = sorted((r for r in recs if r["profile_digest"] == latest), key=lambda r: r["seed"])
         rows, seen = [], set()
         for r in recs:
             if r["row"] in seen:
