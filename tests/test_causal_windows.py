@@ -193,6 +193,16 @@ def test_settle_verdicts_computed_once_travel_to_workers_and_change_no_draw(stac
     assert len(copy._settles) == 0  # verdicts of another dataset do not carry over
 
 
+def test_settle_verdicts_split_over_worker_processes_equal_this_process(stack):
+    serial = CausalResample(mode="online").prepare(stack).warm_up()
+    split = CausalResample(mode="online").prepare(stack).warm_up(num_workers=2)
+    assert len(split._settles) == len(serial.bound.sampler.settle_keys())
+    assert split._settles == serial._settles  # every verdict, reason and detail alike
+    assert any(not v.ok for v in split._settles.values())  # some donors do fail to settle here
+    kept = dict(split._settles)
+    assert split.warm_up(num_workers=2)._settles == kept  # nothing left to settle
+
+
 def _fewer(episodes):
     from rocoda_torch.episodes import EpisodeSet
 
@@ -207,8 +217,10 @@ def test_online_items_never_show_an_object_teleport(stack, env):
         cameras=[],
         obs_horizon=OBS,
         action_horizon=ACT,
+        num_build_workers=2,  # the settle verdicts are computed by two worker processes
         progress=False,
     )
+    assert len(ds.online[0]._settles) == len(ds.online[0].bound.sampler.settle_keys())
     changed = 0
     for i in range(0, len(ds), 3):
         states = ds.item_states(i)

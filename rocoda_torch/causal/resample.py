@@ -359,12 +359,12 @@ class CounterfactualSampler:
             if not verdict.ok:
                 return verdict
         for seg_index in dict.fromkeys(self.frame_segment[source][rows].tolist()):
-            verdict = self._segment_settles(source, seg_index, p, donor)
+            verdict = self.segment_settles(source, seg_index, p, donor)
             if not verdict.ok:
                 return verdict
         return Verdict(True)
 
-    def _segment_settles(self, source: str, seg_index: int, p: Partition, donor: str) -> Verdict:
+    def segment_settles(self, source: str, seg_index: int, p: Partition, donor: str) -> Verdict:
         key = (source, seg_index, p, donor)
         verdict = self._settle_cache.get(key)
         if verdict is None:
@@ -399,7 +399,7 @@ class CounterfactualSampler:
             return 0
         todo = [k for k in keys if k not in self._settle_cache]
         for source, i, p, donor in todo:
-            self._segment_settles(source, i, p, donor)
+            self.segment_settles(source, i, p, donor)
         return len(todo)
 
     def _at_rest_in(self, donor: str, t: int, objects: Sequence[str]) -> list[str]:

@@ -117,7 +117,7 @@ class AugmentedDemoDataset(Dataset):
         if self.online:
             # Bound here, in the main process, with their settle checks done once: workers start from them.
             for t in self.online:
-                t.prepare(self.episodes, env=self._scene_env()).warm_up()
+                t.prepare(self.episodes, env=self._scene_env()).warm_up(num_build_workers, build_backend)
             self._online_ready = True
         if obs_keys is not None:
             self.obs_keys = tuple(obs_keys)

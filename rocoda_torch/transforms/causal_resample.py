@@ -34,8 +34,8 @@ from ..sim.boundary import SimOptions, make_env
 from ..sim.env import ControlledEnv
 
 STREAM = 0xCA05  # random stream id of this transform, so its draws never coincide with another's
-# Online mode settles every (source, segment, partition, donor) up front when there are at most this many
-# (about a millisecond each); larger datasets settle them as they are drawn.
+# Online mode settles every (source, segment, partition, donor) up front when there are at most this many a
+# worker (~11 ms each at 200 pick_place demos: docs/causal.md); larger datasets settle them as they are drawn.
 SETTLE_PRECOMPUTE_LIMIT = 20_000
 
 
@@ -162,11 +162,36 @@ class CausalResample:
         self._bound = _Bound(self, light, env)
         return self
 
-    def warm_up(self) -> CausalResample:
-        """Do once, in this process, the work every process's draws reuse: settle every (source, segment,
-        partition, donor) when there are few enough (`SETTLE_PRECOMPUTE_LIMIT`). The verdicts travel with
-        the transform to DataLoader workers, forked or spawned. Call after `prepare`."""
-        self.bound.precompute_settles()
+    def warm_up(self, num_workers: int = 0, backend: Backend | None = None) -> CausalResample:
+        """Do once the work every process's draws reuse: settle every (source, segment, partition,
+        donor) when there are few enough (`SETTLE_PRECOMPUTE_LIMIT` a worker). The verdicts travel with
+        the transform to DataLoader workers, forked or spawned. Call after `prepare`.
+
+        With `num_workers` > 1 (or a backend) the settles are split over worker processes, each binding
+        its own simulator; the verdicts are the same as in this process."""
+        bound = self.bound
+        runner = backend_for(num_workers, backend)
+        if isinstance(runner, Serial) or not self.validate:
+            bound.precompute_settles()
+            return self
+        keys = bound.sampler.settle_keys()
+        workers = getattr(runner, "workers", None) or getattr(runner, "num_cpus", None) or 1
+        todo = [k for k in keys if k not in self._settles]
+        if len(keys) > SETTLE_PRECOMPUTE_LIMIT * workers or not todo:
+            return self
+        # A few jobs a worker, each a run of keys (one source's keys sit together: its frames once).
+        size = max(1, -(-len(todo) // (4 * workers)))
+        jobs = [todo[i : i + size] for i in range(0, len(todo), size)]
+        plain = self.bound.episodes
+        parts = runner.run_jobs(
+            (_init_worker, (self, plain)),
+            _settle_work,
+            jobs,
+            key=run_key("CausalResample.settles", self.config(), fingerprint(plain)),
+            release=_release_worker,
+        )
+        for part in parts:
+            self._settles.update(part)
         return self
 
     @property
@@ -379,3 +404,10 @@ def _release_worker() -> None:
 def _work(args: tuple[int, int, int]) -> tuple[Episode, RejectionStats]:
     assert _worker is not None
     return _worker.draw_episode(*args)
+
+
+def _settle_work(keys: list) -> dict:
+    """The settle verdicts of a run of (source, segment, partition, donor) keys, in a worker."""
+    assert _worker is not None
+    sampler = _worker.sampler
+    return {key: sampler.segment_settles(*key) for key in keys}
