@@ -4,6 +4,8 @@ Checked from the states alone, with plain MuJoCo calls."""
 
 from __future__ import annotations
 
+import json
+
 import mujoco
 import numpy as np
 import pytest
@@ -195,12 +197,30 @@ def test_settle_verdicts_computed_once_travel_to_workers_and_change_no_draw(stac
 
 def test_settle_verdicts_split_over_worker_processes_equal_this_process(stack):
     serial = CausalResample(mode="online").prepare(stack).warm_up()
-    split = CausalResample(mode="online").prepare(stack).warm_up(num_workers=2)
+    split = CausalResample(mode="online").prepare(stack).warm_up(num_workers=2, min_parallel=1)
     assert len(split._settles) == len(serial.bound.sampler.settle_keys())
     assert split._settles == serial._settles  # every verdict, reason and detail alike
     assert any(not v.ok for v in split._settles.values())  # some donors do fail to settle here
     kept = dict(split._settles)
-    assert split.warm_up(num_workers=2)._settles == kept  # nothing left to settle
+    assert split.warm_up(num_workers=2, min_parallel=1)._settles == kept  # nothing left to settle
+
+
+def test_settle_verdicts_kept_beside_the_episode_cache_for_the_next_dataset(stack, tmp_path):
+    kw = {"cameras": [], "obs_horizon": OBS, "action_horizon": ACT, "cache_dir": tmp_path, "progress": False}
+    first = AugmentedDemoDataset(stack, [CausalResample(mode="online")], **kw)
+    (kept,) = tmp_path.glob("*/settles_*.json")
+    assert len(json.loads(kept.read_text())["verdicts"]) == len(first.online[0]._settles) > 0
+    stamp = kept.stat().st_mtime_ns
+    second = AugmentedDemoDataset(stack, [CausalResample(mode="online")], **kw)
+    assert second.online[0]._settles == first.online[0]._settles
+    assert kept.stat().st_mtime_ns == stamp  # read back whole: nothing left to settle, nothing rewritten
+    AugmentedDemoDataset(stack, [CausalResample(mode="online", settle_tol=2e-3)], **kw)
+    assert len(list(tmp_path.glob("*/settles_*.json"))) == 2  # another configuration, its own verdicts
+    kept.write_text('{"config": ')  # a damaged file: named, ignored, settled again and rewritten
+    with pytest.warns(UserWarning, match=kept.name):
+        third = AugmentedDemoDataset(stack, [CausalResample(mode="online")], **kw)
+    assert third.online[0]._settles == first.online[0]._settles
+    assert len(json.loads(kept.read_text())["verdicts"]) == len(first.online[0]._settles)
 
 
 def _fewer(episodes):
@@ -217,7 +237,6 @@ def test_online_items_never_show_an_object_teleport(stack, env):
         cameras=[],
         obs_horizon=OBS,
         action_horizon=ACT,
-        num_build_workers=2,  # the settle verdicts are computed by two worker processes
         progress=False,
     )
     assert len(ds.online[0]._settles) == len(ds.online[0].bound.sampler.settle_keys())

@@ -161,6 +161,18 @@ class EpisodeCache:
                 "(or ROCODA_CACHE) to a folder on another disk, and run again to resume",
             ) from None
 
+    def read_side_file(self, name: str) -> str | None:
+        """A file a Dataset keeps beside the episodes (settle verdicts), or None when there is none."""
+        try:
+            return (self.dir / name).read_text()
+        except FileNotFoundError:
+            return None
+
+    def write_side_file(self, name: str, text: str) -> None:
+        with self._writing(name):
+            self.dir.mkdir(parents=True, exist_ok=True)
+            _atomic_write(self.dir / name, text)
+
     @property
     def complete(self) -> bool:
         return self.manifest.exists()

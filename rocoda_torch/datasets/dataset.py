@@ -14,15 +14,17 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+import mujoco
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 from torchvision import tv_tensors
 
-from ..backends import Backend
+from ..backends import Backend, run_key
 from ..causal.output import SEGMENT_KEY
 from ..episodes import EpisodeSet, fingerprint
 from ..io.h5cache import open_readonly, read_rows
@@ -117,7 +119,8 @@ class AugmentedDemoDataset(Dataset):
         if self.online:
             # Bound here, in the main process, with their settle checks done once: workers start from them.
             for t in self.online:
-                t.prepare(self.episodes, env=self._scene_env()).warm_up(num_build_workers, build_backend)
+                t.prepare(self.episodes, env=self._scene_env())
+                self._warm_up(t, num_build_workers, build_backend)
             self._online_ready = True
         if obs_keys is not None:
             self.obs_keys = tuple(obs_keys)
@@ -178,6 +181,24 @@ class AugmentedDemoDataset(Dataset):
             if not cache.complete:
                 cache.finish({"key": key, "stages": reports, "episodes": len(current)})
         return current, reports
+
+    def _warm_up(self, t, num_workers: int, backend: Backend | None) -> None:
+        """An online transform's settle verdicts: those an earlier construction kept beside the episode
+        cache, then the rest computed (`warm_up`) and kept for the next one."""
+        if not hasattr(t, "settles_json"):
+            t.warm_up()
+            return
+        name = f"settles_{run_key(t.config(), mujoco.__version__)}.json"
+        text = self.cache.read_side_file(name)
+        if text is not None:
+            try:
+                t.load_settles_json(text)
+            except ValueError as exc:
+                warnings.warn(f"{self.cache.dir / name}: {exc}; settling again", stacklevel=3)
+        known = len(t._settles)
+        t.warm_up(num_workers, backend)
+        if len(t._settles) > known:
+            self.cache.write_side_file(name, t.settles_json())
 
     def _run_stage(self, cache: EpisodeCache, i: int, t, current: EpisodeSet, num_workers: int, bar, backend):
         out, report = t.generate(

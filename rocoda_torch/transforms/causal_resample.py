@@ -16,6 +16,7 @@ graphs and raises on a bad spec, before anything is drawn.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -28,7 +29,7 @@ from ..causal.graphs import CausalGraphs, infer_graphs, stateful_entities
 from ..causal.output import counterfactual_episode
 from ..causal.phases import PhaseTable, segment
 from ..causal.resample import Counterfactual, CounterfactualSampler, RejectionStats
-from ..causal.validate import CounterfactualValidator, recorded_penetration
+from ..causal.validate import CounterfactualValidator, Verdict, recorded_penetration
 from ..episodes import Episode, EpisodeSet, fingerprint
 from ..sim.boundary import SimOptions, make_env
 from ..sim.env import ControlledEnv
@@ -37,6 +38,9 @@ STREAM = 0xCA05  # random stream id of this transform, so its draws never coinci
 # Online mode settles every (source, segment, partition, donor) up front when there are at most this many a
 # worker (~11 ms each at 200 pick_place demos: docs/causal.md); larger datasets settle them as they are drawn.
 SETTLE_PRECOMPUTE_LIMIT = 20_000
+# Fewer settles than this are done in this process even when workers are offered: starting a worker (its
+# imports, its simulator, the phases and graphs) takes longer than settling them here.
+PARALLEL_SETTLE_MIN = 2_000
 
 
 class CausalResample:
@@ -162,22 +166,24 @@ class CausalResample:
         self._bound = _Bound(self, light, env)
         return self
 
-    def warm_up(self, num_workers: int = 0, backend: Backend | None = None) -> CausalResample:
+    def warm_up(
+        self, num_workers: int = 0, backend: Backend | None = None, *, min_parallel: int = PARALLEL_SETTLE_MIN
+    ) -> CausalResample:
         """Do once the work every process's draws reuse: settle every (source, segment, partition,
         donor) when there are few enough (`SETTLE_PRECOMPUTE_LIMIT` a worker). The verdicts travel with
         the transform to DataLoader workers, forked or spawned. Call after `prepare`.
 
-        With `num_workers` > 1 (or a backend) the settles are split over worker processes, each binding
-        its own simulator; the verdicts are the same as in this process."""
+        With `num_workers` > 1 (or a backend) and at least `min_parallel` settles to do, they are split
+        over worker processes, each binding its own simulator; the verdicts are the same as here."""
         bound = self.bound
         runner = backend_for(num_workers, backend)
-        if isinstance(runner, Serial) or not self.validate:
+        keys = bound.sampler.settle_keys() if self.validate else []
+        todo = [k for k in keys if k not in self._settles]
+        if isinstance(runner, Serial) or len(todo) < min_parallel:
             bound.precompute_settles()
             return self
-        keys = bound.sampler.settle_keys()
         workers = getattr(runner, "workers", None) or getattr(runner, "num_cpus", None) or 1
-        todo = [k for k in keys if k not in self._settles]
-        if len(keys) > SETTLE_PRECOMPUTE_LIMIT * workers or not todo:
+        if len(keys) > SETTLE_PRECOMPUTE_LIMIT * workers:
             return self
         # A few jobs a worker, each a run of keys (one source's keys sit together: its frames once).
         size = max(1, -(-len(todo) // (4 * workers)))
@@ -193,6 +199,30 @@ class CausalResample:
         for part in parts:
             self._settles.update(part)
         return self
+
+    def settles_json(self) -> str:
+        """The settle verdicts known so far, as JSON, with the configuration they hold for."""
+        rows = [
+            [source, int(seg), sorted(p), donor, v.ok, v.reason, v.detail]
+            for (source, seg, p, donor), v in self._settles.items()
+        ]
+        return json.dumps({"config": self.config(), "verdicts": rows}, default=str)
+
+    def load_settles_json(self, text: str) -> int:
+        """Take the verdicts of `settles_json` made with this configuration (after `prepare`); returns
+        how many were taken (0 for another configuration). Raises ValueError on a malformed text."""
+        try:
+            data = json.loads(text)
+            if data["config"] != json.loads(json.dumps(self.config(), default=str)):
+                return 0
+            verdicts = {
+                (str(source), int(seg), frozenset(p), str(donor)): Verdict(bool(ok), str(reason), str(detail))
+                for source, seg, p, donor, ok, reason, detail in data["verdicts"]
+            }
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"not a settle-verdict file: {type(exc).__name__}: {exc}") from None
+        self._settles.update(verdicts)
+        return len(verdicts)
 
     @property
     def bound(self) -> _Bound:
