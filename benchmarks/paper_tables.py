@@ -133,7 +133,9 @@ TABLES: dict[str, dict] = {
     "regrasp": {
         "task": "stack_three",
         "cameras": ["agentview", "robot0_eye_in_hand"],
-        "variants": ["in_distribution"],
+        # missed_grasp: every rollout's first grasp is made to miss (the cube slides 8 cm), so that what a
+        # policy does after a failed grasp is seen in every rollout, not only in the few it misses.
+        "variants": ["in_distribution", "missed_grasp"],
         "rows": {
             "gripper_factorised": [se3(), *CAUSAL],
             "gripper_not_factorised": [se3(), {**CAUSAL[0], "gripper": False}],
@@ -286,6 +288,8 @@ def table_profile(name: str, profile: dict, args) -> dict:
     for k, v in spec.get("profile", {}).items():
         if getattr(args, k, None) is None:
             p[k] = v
+    if "missed_grasp" in spec["variants"]:  # evaluated since 2026-12-17: older records lack it
+        p["variants"] = list(spec["variants"])
     entries = [t for r in spec["rows"].values() for t in r]
     if any(t["name"] == "CausalResample" and t.get("mode") != "online" for t in entries):
         p["causal"] = {"mode": "episode", "num_per_episode": CAUSAL[0]["num_per_episode"]}
@@ -387,7 +391,10 @@ def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
                     "rollouts",
                     "rollout_steps_per_s",
                     "mean_steps",
+                    "perturbed_rate",
+                    "regrasp_rate_when_perturbed",
                 )
+                if k in e
             }
             for v, e in evals.items()
         },
@@ -428,6 +435,7 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             "paper %",
             "subtasks reached % (in distribution)",
             "re-grasp %",
+            *(["first grasp made to miss %", "re-grasp % after it"] if "missed_grasp" in variants else []),
             "train min",
             "eval min",
         ]
@@ -443,6 +451,10 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             signals = rr[0]["eval"]["in_distribution"]["signal_rates"]
             cells.append(", ".join(f"{s} {_signal_pct(rr, s):.0f}" for s in signals))
             cells.append(f"{100 * np.mean([r['eval']['in_distribution']['regrasp_rate'] for r in rr]):.0f}")
+            if "missed_grasp" in variants:
+                missed = [r["eval"]["missed_grasp"] for r in rr if "missed_grasp" in r["eval"]]
+                cells.append(mean_std([m["perturbed_rate"] for m in missed]))
+                cells.append(mean_std([m["regrasp_rate_when_perturbed"] for m in missed]))
             cells.append(f"{np.mean([r['minutes']['train'] for r in rr]):.1f}")
             cells.append(f"{np.mean([r['minutes']['eval'] for r in rr]):.1f}")
             rows.append(cells)

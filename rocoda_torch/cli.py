@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 RAY_MISSING_LINE = "--ray needs Ray: pip install 'rocoda-torch[distributed]' (or pip install ray)"
-VARIANT_CHOICES = ("in_distribution", "ood_texture", "ood_distractors")
+VARIANT_CHOICES = ("in_distribution", "ood_texture", "ood_distractors", "missed_grasp")  # eval.rollout's
 
 
 def _non_negative_int(text: str) -> int:

@@ -3,7 +3,8 @@
 Success is scored as robomimic scores it: an episode succeeds if the task's success check holds at any
 step within the horizon (the episode ends there). Beside it every subtask signal is reported (reached at
 any step), and whether the gripper re-grasped (closed without the first grasp signal, reopened, and later
-grasped): the paper's emergent behaviour.
+grasped): the paper's emergent behaviour. The `missed_grasp` variant makes each rollout's first grasp
+attempt miss (`perturb.MissedGrasp`), so that re-grasping is asked for in every rollout.
 
 Initial scenes come from `(seed, rollout index)` on their own random stream, disjoint from the streams the
 expert demos and the augmentations draw from, so rollouts never start from a training scene. Several
@@ -25,20 +26,26 @@ from ..sim.mjcf import TEXTURES
 from ..sim.task_env import TaskEnv
 from ..sim.tasks import make_task
 from .ensemble import TemporalEnsembler
+from .perturb import MissedGrasp
 from .policy import Policy
 
 ROLLOUT_STREAM = 0x5E7  # the random stream of rollout initial scenes (expert demos use stream 0)
-VARIANTS = ("in_distribution", "ood_texture", "ood_distractors")
+PERTURB_STREAM = 0x5E8  # the missed_grasp perturbation's draws
+VARIANTS = ("in_distribution", "ood_texture", "ood_distractors", "missed_grasp")
+PICK_PLACE_VARIANTS = ("ood_texture", "ood_distractors")
 
 
 def variant_configs(task: str, task_config: dict, variant: str, count: int) -> list[dict]:
     """The task configuration of each of `count` rollouts under `variant`.
 
     `ood_texture`: the held-out textures, one after the other (the training data has none);
-    `ood_distractors`: every distractor in play. Only pick_place has these knobs."""
+    `ood_distractors`: every distractor in play. Only pick_place has these knobs. `missed_grasp` keeps the
+    training configuration (its perturbation acts during the rollout)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; variants are {list(VARIANTS)}")
-    if variant == "in_distribution":
+    if variant == "missed_grasp":
+        grasp_target(make_task(task, **task_config))  # raises where the task has no grasp to miss
+    if variant not in PICK_PLACE_VARIANTS:
         return [dict(task_config)] * count
     if task != "pick_place":
         raise ValueError(f"variant {variant!r} exists for pick_place only, not for {task!r}")
@@ -50,6 +57,16 @@ def variant_configs(task: str, task_config: dict, variant: str, count: int) -> l
     return [{**task_config, "num_distractors": MAX_DISTRACTORS}] * count
 
 
+def grasp_target(task) -> tuple[str, str, str]:
+    """(arm, grasp signal, object) of the task's first subtask with a signal and a target object."""
+    for sub in task.subtasks:
+        if sub.signal and sub.target in task.objects:
+            return sub.arm, sub.signal, sub.target
+    raise ValueError(
+        f"variant 'missed_grasp' needs a subtask grasping an object; task {task.name!r} has none"
+    )
+
+
 @dataclass
 class RolloutResults:
     """Per-rollout outcomes; `summary()` has the rates."""
@@ -58,6 +75,7 @@ class RolloutResults:
     steps: list[int] = field(default_factory=list)
     signals: dict[str, list[bool]] = field(default_factory=dict)
     regrasp: list[bool] = field(default_factory=list)
+    perturbed: list[bool] = field(default_factory=list)  # missed_grasp: the first grasp was made to miss
     frames: list[np.ndarray] = field(default_factory=list)  # the first rollout's frames, first camera
     env_steps: int = 0
     seconds: float = 0.0
@@ -72,6 +90,10 @@ class RolloutResults:
             "mean_steps": float(np.mean(self.steps)) if n else math.nan,
             "rollout_steps_per_s": self.env_steps / self.seconds if self.seconds else math.nan,
         }
+        if self.perturbed:
+            out["perturbed_rate"] = float(np.mean(self.perturbed))
+            hit = [r for r, p in zip(self.regrasp, self.perturbed, strict=True) if p]
+            out["regrasp_rate_when_perturbed"] = float(np.mean(hit)) if hit else math.nan
         return out
 
 
@@ -149,6 +171,7 @@ def run_rollouts(
             record=record_frames and first == 0,
             device=torch.device(device),
             out=out,
+            miss_grasp=variant == "missed_grasp",
         )
         if progress:
             progress(len(idx))
@@ -180,6 +203,7 @@ def _run_batch(
     record: bool,
     device: torch.device,
     out: RolloutResults,
+    miss_grasp: bool = False,
 ) -> None:
     n = len(envs)
     for env, i in zip(envs, indices, strict=True):
@@ -191,6 +215,15 @@ def _run_batch(
     steps = np.full(n, horizon)
     reached: dict[str, np.ndarray] = {}
     watches = [_GraspWatch() for _ in envs]
+    misses: list[MissedGrasp] = []
+    if miss_grasp:
+        arm, miss_signal, target = grasp_target(envs[0].task)
+        miss_col = list(envs[0].arms).index(arm) * envs[0].dims_per_arm + envs[0].dims_per_arm - 1
+        misses = [
+            MissedGrasp(env, arm, target, np.random.default_rng([seed, i, PERTURB_STREAM]))
+            for env, i in zip(envs, indices, strict=True)
+        ]
+        holding = np.zeros(n, bool)
     history: deque[dict] = deque(maxlen=policy.obs_horizon)
     ensembler = TemporalEnsembler(policy.chunk, ensemble_k) if temporal_ensemble else None
     plan: torch.Tensor | None = None
@@ -212,12 +245,16 @@ def _run_batch(
         for j, env in enumerate(envs):
             if done[j]:
                 continue
+            if misses:
+                misses[j].before_step(actions[j][miss_col], bool(holding[j]))
             env.step(actions[j])
             out.env_steps += 1
             signals = env.signals()
             for k, on in signals.items():
                 reached.setdefault(k, np.zeros(n, bool))[j] |= on
             watches[j].update(actions[j][gripper_col], bool(signals.get(grasp_signal, False)))
+            if misses:
+                holding[j] = bool(signals.get(miss_signal, False))
             if env.success():
                 success[j] = done[j] = True
                 steps[j] = t + 1
@@ -228,6 +265,7 @@ def _run_batch(
     for k, v in reached.items():
         out.signals.setdefault(k, []).extend(v.tolist())
     out.regrasp += [w.regrasped for w in watches]
+    out.perturbed += [m.moved for m in misses]
 
 
 def _observe(policy: Policy, envs: list[TaskEnv], image_size, eval_image, device) -> dict:
@@ -256,4 +294,12 @@ def _stack(frames: list[dict], policy: Policy) -> dict:
     }
 
 
-__all__ = ["ROLLOUT_STREAM", "VARIANTS", "RolloutResults", "run_rollouts", "variant_configs"]
+__all__ = [
+    "PERTURB_STREAM",
+    "ROLLOUT_STREAM",
+    "VARIANTS",
+    "RolloutResults",
+    "grasp_target",
+    "run_rollouts",
+    "variant_configs",
+]
