@@ -392,6 +392,7 @@ def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
                     "rollout_steps_per_s",
                     "mean_steps",
                     "perturbed_rate",
+                    "reopened_rate_when_perturbed",
                     "regrasp_rate_when_perturbed",
                 )
                 if k in e
@@ -435,7 +436,11 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             "paper %",
             "subtasks reached % (in distribution)",
             "re-grasp %",
-            *(["first grasp made to miss %", "re-grasp % after it"] if "missed_grasp" in variants else []),
+            *(
+                ["first grasp made to miss %", "reopened % after it", "re-grasp % after it"]
+                if "missed_grasp" in variants
+                else []
+            ),
             "train min",
             "eval min",
         ]
@@ -454,6 +459,7 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             if "missed_grasp" in variants:
                 missed = [r["eval"]["missed_grasp"] for r in rr if "missed_grasp" in r["eval"]]
                 cells.append(mean_std([m["perturbed_rate"] for m in missed]))
+                cells.append(mean_std([m["reopened_rate_when_perturbed"] for m in missed]))
                 cells.append(mean_std([m["regrasp_rate_when_perturbed"] for m in missed]))
             cells.append(f"{np.mean([r['minutes']['train'] for r in rr]):.1f}")
             cells.append(f"{np.mean([r['minutes']['eval'] for r in rr]):.1f}")

@@ -76,6 +76,7 @@ class RolloutResults:
     signals: dict[str, list[bool]] = field(default_factory=dict)
     regrasp: list[bool] = field(default_factory=list)
     perturbed: list[bool] = field(default_factory=list)  # missed_grasp: the first grasp was made to miss
+    reopened: list[bool] = field(default_factory=list)  # the gripper reopened after a closing that missed
     frames: list[np.ndarray] = field(default_factory=list)  # the first rollout's frames, first camera
     env_steps: int = 0
     seconds: float = 0.0
@@ -92,8 +93,10 @@ class RolloutResults:
         }
         if self.perturbed:
             out["perturbed_rate"] = float(np.mean(self.perturbed))
-            hit = [r for r, p in zip(self.regrasp, self.perturbed, strict=True) if p]
-            out["regrasp_rate_when_perturbed"] = float(np.mean(hit)) if hit else math.nan
+            hit = [i for i, p in enumerate(self.perturbed) if p]
+            for key, values in (("reopened", self.reopened), ("regrasp", self.regrasp)):
+                rate = float(np.mean([values[i] for i in hit])) if hit else math.nan
+                out[f"{key}_rate_when_perturbed"] = rate
         return out
 
 
@@ -265,6 +268,7 @@ def _run_batch(
     for k, v in reached.items():
         out.signals.setdefault(k, []).extend(v.tolist())
     out.regrasp += [w.regrasped for w in watches]
+    out.reopened += [w.missed for w in watches]
     out.perturbed += [m.moved for m in misses]
 
 
