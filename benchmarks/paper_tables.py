@@ -7,7 +7,9 @@ rollouts, and keep one record per (table, row, seed) in a results store.
     python benchmarks/paper_tables.py --quick                   # one row, one seed, a few hundred steps
 
 A rerun skips the records the store already has (for the same profile: steps, sizes, rollouts); an
-interrupted run resumes its training from the last checkpoint of its run folder (`--work`). Records are
+interrupted run resumes its training from the last checkpoint of its run folder (`--work`); where a profile
+change touched only the evaluation (a new variant), a finished run of the same training config is evaluated
+again rather than trained again (the record says `train_reused_from`). Records are
 appended to `benchmarks/results/paper_tables.jsonl` as each (row, seed) finishes; commit it as it grows.
 `--device cuda` runs the same set on a GPU.
 """
@@ -354,13 +356,38 @@ def append_record(path: Path, record: dict) -> None:
         os.close(fd)
 
 
+def trained_twin(records: list[dict], table_name: str, row: str, seed: int, cfg, device: str) -> dict | None:
+    """A record of this (table, row, seed) under another profile whose run trained this very config to
+    the end (a profile change that touched only the evaluation, e.g. a new variant): its training is
+    this one's, as training is deterministic, so its checkpoint is evaluated instead of trained again."""
+    want = json.loads(json.dumps(cfg.to_dict()))  # as train() wrote it
+    for r in reversed(records):
+        if (r["table"], r["row"], r["seed"], r.get("device")) != (table_name, row, seed, device):
+            continue
+        run = Path(r["run_dir"])
+        try:
+            same = json.loads((run / "config.json").read_text()) == want
+            summary = json.loads((run / "summary.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if same and summary.get("steps") == cfg.steps and Path(summary.get("checkpoint", "")).is_file():
+            return {**r, "summary": summary}
+    return None
+
+
 def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
     cfg = row_config(table_name, row, seed, profile, args.cache_dir)
     key = digest({"profile": profile, "config": cfg.to_dict() | {"cache_dir": None}})
     run_dir = Path(args.work) / table_name / row / f"seed{seed}-{key}"
-    started = time.perf_counter()
-    summary = train(cfg, run_dir, progress=not args.quiet, device=args.device)
-    train_min = (time.perf_counter() - started) / 60
+    twin = None
+    if not run_dir.exists():
+        twin = trained_twin(read_store(store), table_name, row, seed, cfg, args.device)
+    if twin is not None:
+        run_dir, summary, train_min = Path(twin["run_dir"]), twin["summary"], twin["minutes"]["train"]
+    else:
+        started = time.perf_counter()
+        summary = train(cfg, run_dir, progress=not args.quiet, device=args.device)
+        train_min = (time.perf_counter() - started) / 60
     evals = {}
     eval_started = time.perf_counter()
     for variant in TABLES[table_name]["variants"]:
@@ -401,6 +428,7 @@ def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
         },
         "minutes": {"train": train_min, "eval": (time.perf_counter() - eval_started) / 60},
         "device": args.device,
+        **({"train_reused_from": twin["profile_digest"]} if twin is not None else {}),
         "machine": machine(),
         "date": datetime.date.today().isoformat(),
     }
