@@ -141,6 +141,10 @@ TABLES: dict[str, dict] = {
         "rows": {
             "gripper_factorised": [se3(), *CAUSAL],
             "gripper_not_factorised": [se3(), {**CAUSAL[0], "gripper": False}],
+            # Openings from open to fully closed while nothing is held (the paper's "augmenting the
+            # states of the gripper positions" in transition phases), and any recorded opening.
+            "gripper_range": [se3(), {**CAUSAL[0], "gripper_openings": "range"}],
+            "gripper_any_phase": [se3(), {**CAUSAL[0], "gripper_openings": "any_phase"}],
         },
     },
 }

@@ -315,3 +315,62 @@ def test_donors_per_source_bounds_where_partitions_come_from(stack):
     assert "donors_per_source" not in CausalResample().config()  # caches made before stay valid
     with pytest.raises(ValueError, match="donors_per_source must be a positive integer or None, got 0"):
         CausalResample(donors_per_source=0)
+
+
+def _arm_object_contacts(m, d, state, arm_root: int) -> set[tuple[int, int]]:
+    """(arm geom, object body) pairs in contact at a flat state, from MuJoCo alone."""
+    import mujoco
+
+    d.qpos[:] = state[1 : 1 + m.nq]
+    d.qvel[:] = state[1 + m.nq :]
+    mujoco.mj_forward(m, d)
+    free = {b for b in range(m.nbody) if m.body_jntnum[b] and m.jnt_type[m.body_jntadr[b]] == 0}
+    out = set()
+    for c in d.contact[: d.ncon]:
+        for g, other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+            if m.body_rootid[m.geom_bodyid[g]] == arm_root and m.geom_bodyid[other] in free:
+                out.add((int(g), int(m.geom_bodyid[other])))
+    return out
+
+
+@pytest.mark.parametrize("openings", ["range", "any_phase"])
+def test_gripper_openings_from_other_phases_change_only_free_fingers(stack, openings):
+    """With finger openings from any phase (or from open to fully closed): fingers change only at steps
+    where the arm touches no cube, held still there, to openings the demos recorded (any_phase) or down to
+    closed beyond anything recorded (range); the arm joints and actions stay the source's, and the new
+    opening gives the arm no cube contact. Contacts from plain MuJoCo calls."""
+    import mujoco
+
+    out, _ = CausalResample(num_per_episode=1, gripper_openings=openings).generate(stack, seed=4)
+    env = make_env(stack)
+    m, d = env.model, mujoco.MjData(env.model)
+    ctrl = env.controllers["robot0"]
+    q = 1 + ctrl.finger_qpos_idx
+    v = 1 + m.nq + np.array([m.jnt_dofadr[j] for j in _finger_joints(env, ctrl)])
+    joints = _arm_columns(env, fingers=False)
+    root = m.body_rootid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, ctrl.spec.hand)]
+    recorded = np.concatenate([np.asarray(e.states)[:, q] for e in stack])
+    openings_seen = []
+    for ep in out:
+        src = np.asarray(stack[ep.provenance.source_demo].states)
+        states = np.asarray(ep.states)
+        assert np.array_equal(states[:, joints], src[:, joints]) and np.array_equal(
+            ep.actions, stack[ep.provenance.source_demo].actions
+        )
+        for t in np.flatnonzero(np.abs(states[:, q] - src[:, q]).max(1) > 1e-9):
+            assert not _arm_object_contacts(m, d, src[t], root)  # the source's arm touched no cube here
+            assert not _arm_object_contacts(m, d, states[t], root)
+            assert np.all(states[t, v] == 0.0)
+            openings_seen.append(states[t, q])
+    seen = np.array(openings_seen)
+    assert len(seen) > 0
+    gap = np.abs(seen).sum(1)  # the built-in Panda's fingers are both 0 closed, 0.04 open
+    if openings == "range":
+        assert gap.min() < np.abs(recorded).sum(1).min() - 0.005  # closer to shut than any demo's grip
+    else:
+        assert all(np.abs(recorded - o).max(1).min() < 1e-12 for o in seen)  # each a recorded opening
+        assert gap.min() < np.abs(recorded[: len(stack[0])]).sum(1).max() - 0.02  # a grip, not open
+    assert CausalResample(gripper_openings=openings).config()["gripper_openings"] == openings
+    assert "gripper_openings" not in CausalResample().config()  # caches made before stay valid
+    with pytest.raises(ValueError, match="gripper_openings must be one of"):
+        CausalResample(gripper_openings="closed")

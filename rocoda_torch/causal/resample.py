@@ -56,6 +56,10 @@ class Assignment:
     end: int
 
 
+# Where the gripper factorisation takes a finger opening from (see `CounterfactualSampler._opening`).
+GRIPPER_OPENINGS = ("same_phase", "any_phase", "range")
+
+
 @dataclass
 class Counterfactual:
     source: str
@@ -135,16 +139,23 @@ class CounterfactualSampler:
         donors_per_source: int | None = None,
         coherent: bool = True,
         gripper: bool = False,
+        gripper_openings: str = "same_phase",
         settle_cache: dict | None = None,
     ) -> None:
         """`validator=None` accepts every draw unchecked; `coherent=False` draws every step's partitions
         afresh (both together: the CoDA baseline). `gripper`: in joint segments where an arm touches no
         object, its finger opening is taken from another demo's same segment too (the paper's gripper
-        factorisation), validated to add no contact of the arm. `donors_per_source`: the most donors
-        each source draws from (`donors(source)`), None for all the others."""
+        factorisation), validated to add no contact of the arm; `gripper_openings` says where the opening
+        comes from (`GRIPPER_OPENINGS`). `donors_per_source`: the most donors each source draws from
+        (`donors(source)`), None for all the others."""
+        if gripper_openings not in GRIPPER_OPENINGS:
+            raise ValueError(
+                f"gripper_openings must be one of {list(GRIPPER_OPENINGS)}, got {gripper_openings!r}"
+            )
         self.graphs, self.scene, self.validator, self.max_draws = graphs, scene, validator, max_draws
         self.coherent = coherent
         self.gripper = gripper
+        self.gripper_openings = gripper_openings
         self.names = phases.comparable
         if len(self.names) < 2:
             raise ValueError(
@@ -163,7 +174,8 @@ class CounterfactualSampler:
             # An articulated object's inner joints (a lid's hinge) travel with its pose.
             self._slices[name] = scene.object_state_index(name)
         self._entity_index = {e.name: i for i, e in enumerate(scene.entities)}
-        self._fingers: dict[str, np.ndarray] = {}
+        self._fingers: dict[str, np.ndarray] = {}  # per arm: state columns of finger positions, velocities
+        self._finger_span: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # per arm: fingers open, closed
         self._free: dict[str, dict[str, np.ndarray]] = {}
         if gripper:
             for arm, spec in scene.arm_specs.items():
@@ -171,6 +183,13 @@ class CounterfactualSampler:
                 q = [1 + int(m.jnt_qposadr[j]) for j in ids]
                 v = [1 + m.nq + int(m.jnt_dofadr[j]) for j in ids]
                 self._fingers[arm] = np.array(q + v, dtype=np.int64)
+                # From open (as every demo starts) to the end of the joint range away from it: closed.
+                opened = np.median([self.states[n][0, q] for n in self.names], axis=0)
+                ends = m.jnt_range[ids]
+                far = np.where(
+                    np.abs(ends[:, 0] - opened) > np.abs(ends[:, 1] - opened), ends[:, 0], ends[:, 1]
+                )
+                self._finger_span[arm] = (opened, far)
             # Per source step: whether each arm touches an object (its finger opening then matters).
             objects = np.array([e.kind == "object" for e in scene.entities] + [False])
             for n in self.names:
@@ -255,36 +274,79 @@ class CounterfactualSampler:
                     self._fill(cf, parts, t, t + 1, rng, seg.phases)
                 continue
             previous = self._fill(cf, parts, seg.start, seg.end, rng, seg.phases, prefer=previous)
-            self._fill_fingers(cf, seg.start, seg.end, rng)
+            self._fill_fingers(cf, seg.start, seg.end, rng, partial=True)
         return cf
 
-    def _fill_fingers(self, cf: Counterfactual, lo: int, hi: int, rng: np.random.Generator) -> None:
+    def _fill_fingers(
+        self, cf: Counterfactual, lo: int, hi: int, rng: np.random.Generator, *, partial: bool = False
+    ) -> None:
         """Gripper factorisation over rows lo:hi of one joint segment: for each arm that touches no object
-        at any of these source steps, the finger opening of a donor at the same progress, kept only if it
-        gives the arm no contact that the counterfactual did not already have."""
+        at any of these source steps, another finger opening (`gripper_openings`), kept only if it gives
+        the arm no contact that the counterfactual did not already have. `partial`: an opening held still
+        may cover only the longest run of rows where it fits (an episode, whose cuts windows respect; not
+        an item's window, whose frames must agree)."""
         rows = cf.frames[lo:hi]
-        others = self.donors(cf.source)
         for arm, idx in self._fingers.items():
             if not self._free[cf.source][arm][rows].all():
                 continue
             a = self._entity_index[arm]
-            for donor in [others[i] for i in rng.permutation(len(others))][: self.max_draws]:
-                dframes = self.donor_frames(cf.source, rows, donor)
-                if dframes is None:
+            for fingers, donor, origin in self._openings(cf.source, arm, rows, rng):
+                base = cf.states[lo:hi]
+                trial = base.copy()
+                trial[:, idx] = fingers
+                # The fingers touching each other (a grip closed on air) is no contact with anything else.
+                ok = np.array(
+                    [
+                        self._touches(s, a) - {a} <= self._touches(b, a)
+                        for s, b in zip(trial, base, strict=True)
+                    ]
+                )
+                if self.gripper_openings == "same_phase" or not partial:  # all of the rows or none
+                    if not ok.all():
+                        continue
+                    i, j = 0, len(ok)
+                else:
+                    # An opening held still may fit only part of the segment (no closed grip around the
+                    # cube it descends to): the longest run of steps where it adds no contact.
+                    i, j = _longest_run(ok)
+                if i == j or np.array_equal(trial[i:j], base[i:j]):
                     continue
-                trial = cf.states[lo:hi].copy()
-                trial[:, idx] = self.states[donor][dframes][:, idx]
-                if np.array_equal(trial, cf.states[lo:hi]) or not all(
-                    self._touches(s, a) <= self._touches(b, a)
-                    for s, b in zip(trial, cf.states[lo:hi], strict=True)
-                ):
-                    continue
-                cf.states[lo:hi] = trial
-                cf.gripper.append(Assignment((f"{arm}.fingers",), donor, int(rows[0]), int(rows[-1]) + 1))
+                cf.states[lo + i : lo + j] = trial[i:j]
+                cf.gripper.append(Assignment((f"{arm}.fingers",), donor, int(rows[i]), int(rows[j - 1]) + 1))
                 key = f"{arm}.fingers"
                 if key in cf.origins:
-                    cf.origins[key][lo:hi] = [(donor, int(f)) for f in dframes]
+                    cf.origins[key][lo + i : lo + j] = origin[i:j]
                 break
+
+    def _openings(self, source: str, arm: str, rows: np.ndarray, rng: np.random.Generator):
+        """Up to `max_draws` candidate finger states for the rows (positions and velocities, a row each),
+        with the donor each names and each row's origin.
+
+        same_phase: a donor's fingers at the same progress through the same joint segment (they move as
+        the donor's did); any_phase: the opening at one frame of a donor, any phase (a closed grip while
+        approaching), held still; range: every finger the same fraction of the way from open (as the demos
+        start) to the end of its joint range (closed), drawn uniformly, held still: fully closed included,
+        which no demo shows."""
+        idx = self._fingers[arm]
+        n = len(idx) // 2
+        others = self.donors(source)
+        if self.gripper_openings == "same_phase":
+            for donor in [others[i] for i in rng.permutation(len(others))][: self.max_draws]:
+                dframes = self.donor_frames(source, rows, donor)
+                if dframes is not None:
+                    yield self.states[donor][dframes][:, idx], donor, [(donor, int(f)) for f in dframes]
+            return
+        still = np.zeros(n)
+        for k in range(self.max_draws):
+            if self.gripper_openings == "range":
+                opened, closed = self._finger_span[arm]
+                q = opened + rng.uniform() * (closed - opened)
+                yield np.tile(np.concatenate((q, still)), (len(rows), 1)), "range", [("range", k)] * len(rows)
+            else:
+                donor = others[int(rng.integers(len(others)))]
+                f = int(rng.integers(len(self.states[donor])))
+                q = self.states[donor][f, idx[:n]]
+                yield np.tile(np.concatenate((q, still)), (len(rows), 1)), donor, [(donor, f)] * len(rows)
 
     def _touches(self, state: np.ndarray, entity: int) -> set[int]:
         """The entities (-1: the world) that `entity` is in contact with at `state`."""
@@ -431,6 +493,19 @@ def _donor_set(source: str, names: Sequence[str], limit: int | None) -> tuple[st
     rng = np.random.default_rng([zlib.crc32(source.encode()), len(names), limit])
     picked = set(rng.choice(len(others), size=limit, replace=False).tolist())
     return tuple(n for i, n in enumerate(others) if i in picked)
+
+
+def _longest_run(mask: np.ndarray) -> tuple[int, int]:
+    """(start, end) of the longest run of True in a boolean array ((0, 0) when there is none)."""
+    best, start = (0, 0), None
+    for t, on in enumerate([*mask.tolist(), False]):
+        if on and start is None:
+            start = t
+        elif not on and start is not None:
+            if t - start > best[1] - best[0]:
+                best = (start, t)
+            start = None
+    return best
 
 
 def _frame_index(segments: list[Segment]) -> np.ndarray:

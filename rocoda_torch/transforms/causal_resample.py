@@ -28,7 +28,7 @@ from ..backends import Backend, Serial, backend_for, run_key
 from ..causal.graphs import CausalGraphs, infer_graphs, stateful_entities
 from ..causal.output import counterfactual_episode
 from ..causal.phases import PhaseTable, segment
-from ..causal.resample import Counterfactual, CounterfactualSampler, RejectionStats
+from ..causal.resample import GRIPPER_OPENINGS, Counterfactual, CounterfactualSampler, RejectionStats
 from ..causal.validate import CounterfactualValidator, Verdict, recorded_penetration
 from ..episodes import Episode, EpisodeSet, fingerprint
 from ..sim.boundary import SimOptions, make_env
@@ -63,6 +63,7 @@ class CausalResample:
         validate: bool = True,
         coherent: bool = True,
         gripper: bool = True,
+        gripper_openings: str = "same_phase",
     ) -> None:
         """`validate=False, coherent=False` is the paper's CoDA baseline (Pitis et al. 2020, as RoCoDA
         compares with it): every step's independent partitions are drawn afresh from a random donor at the
@@ -70,7 +71,10 @@ class CausalResample:
         interpenetrate and jump from step to step. Either switch alone is for ablations. `gripper`: the
         paper's gripper factorisation, on by default (not in the CoDA baseline): where an arm touches no
         object for a whole joint segment, its finger opening comes from another demo's same segment too,
-        validated to add no contact; its joints and the actions stay the source's.
+        validated to add no contact; its joints and the actions stay the source's. `gripper_openings`:
+        where that opening comes from: "same_phase" (a donor's same segment, moving as the donor's did),
+        "any_phase" (a donor's opening at any frame, a closing grip while approaching, held still) or
+        "range" (drawn uniformly from open to fully closed, held still).
 
         `donors_per_source`: each source demo takes its partitions from a fixed set of at most this many
         other demos (the same set in every process and epoch), instead of from all of them. An online draw
@@ -106,6 +110,11 @@ class CausalResample:
         self.validate = validate
         self.coherent = coherent
         self.gripper = gripper
+        if gripper_openings not in GRIPPER_OPENINGS:
+            raise ValueError(
+                f"gripper_openings must be one of {list(GRIPPER_OPENINGS)}, got {gripper_openings!r}"
+            )
+        self.gripper_openings = gripper_openings
         self._bound: _Bound | None = None
         # Settle verdicts by (source, segment, partition, donor): kept on the transform (and pickled with
         # it) so that DataLoader workers start from what the main process computed.
@@ -138,6 +147,7 @@ class CausalResample:
             "sim": None if self.sim is None else self.sim.config(),
             # Only when set: the caches made before the option existed stay valid.
             **({} if self.donors_per_source is None else {"donors_per_source": self.donors_per_source}),
+            **({} if self.gripper_openings == "same_phase" else {"gripper_openings": self.gripper_openings}),
         }
 
     def __getstate__(self) -> dict[str, Any]:
@@ -379,6 +389,7 @@ class _Bound:
             donors_per_source=t.donors_per_source,
             coherent=t.coherent,
             gripper=t.gripper and t.coherent and t.validate,
+            gripper_openings=t.gripper_openings,
             settle_cache=t._settles,
         )
 
