@@ -374,3 +374,24 @@ def test_gripper_openings_from_other_phases_change_only_free_fingers(stack, open
     assert "gripper_openings" not in CausalResample().config()  # caches made before stay valid
     with pytest.raises(ValueError, match="gripper_openings must be one of"):
         CausalResample(gripper_openings="closed")
+
+
+def test_online_windows_take_a_held_still_opening_over_every_frame_or_none(stack):
+    """Online draws with `gripper_openings="range"`: an item's fingers are the source's, or one drawn
+    opening at every frame of it (never a jump inside a frame stack), at rest, with the arm unmoved."""
+    online = CausalResample(mode="online", gripper_openings="range").prepare(stack)
+    env = make_env(stack)
+    ctrl = env.controllers["robot0"]
+    q = 1 + ctrl.finger_qpos_idx
+    v = 1 + env.model.nq + np.array([env.model.jnt_dofadr[j] for j in _finger_joints(env, ctrl)])
+    joints = _arm_columns(env, fingers=False)
+    src = np.asarray(stack["demo_1"].states)
+    changed = 0
+    for index in range(30):
+        frames = [3 + index, 4 + index, 5 + index]  # the approach to the first cube
+        w = online.sample("demo_1", frames, seed=0, epoch=0, index=index)
+        assert np.array_equal(w[:, joints], src[frames][:, joints])
+        if not np.array_equal(w[:, q], src[frames][:, q]):
+            changed += 1
+            assert np.all(w[:, q] == w[0, q]) and np.all(w[:, v] == 0.0)  # one opening, every frame, at rest
+    assert changed > 0
