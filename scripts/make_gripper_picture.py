@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image
 
 from rocoda_torch.io import read_robomimic
-from rocoda_torch.pictures import label
+from rocoda_torch.pictures import label, widest_finger_change
 from rocoda_torch.transforms import CausalResample
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,13 +31,7 @@ def main() -> None:
     out, _ = transform.generate(episodes, seed=0)
     env = transform.bound.env
     fingers = 1 + env.controllers["robot0"].finger_qpos_idx
-    best = (0.0, None, 0)
-    for cf in out:
-        src = np.asarray(episodes[cf.provenance.source_demo].states)
-        diff = np.abs(cf.states[:, fingers] - src[:, fingers]).sum(axis=1)
-        t = int(diff.argmax())
-        if diff[t] > best[0]:
-            best = (float(diff[t]), cf, t)
+    best = widest_finger_change(out, episodes, fingers)
     gap, cf, t = best
     src = np.asarray(episodes[cf.provenance.source_demo].states)
     tiles = []

@@ -22,7 +22,7 @@ from PIL import Image
 
 from rocoda_torch.eval.perturb import MissedGrasp
 from rocoda_torch.eval.rollout import grasp_target
-from rocoda_torch.pictures import label
+from rocoda_torch.pictures import label, widest_finger_change
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import make_task
@@ -79,13 +79,7 @@ def gripper_range(demos) -> None:
     out, _ = transform.generate(demos, seed=0)
     env = transform.bound.env
     fingers = 1 + env.controllers["robot0"].finger_qpos_idx
-    best = (0.0, None, 0)
-    for cf in out:
-        src = np.asarray(demos[cf.provenance.source_demo].states)
-        diff = np.abs(cf.states[:, fingers] - src[:, fingers]).sum(axis=1)
-        t = int(diff.argmax())
-        if diff[t] > best[0]:
-            best = (float(diff[t]), cf, t)
+    best = widest_finger_change(out, demos, fingers)
     _, cf, t = best
     src = np.asarray(demos[cf.provenance.source_demo].states)
     opening = lambda s: 1000 * float(np.abs(s[fingers]).sum())
