@@ -296,6 +296,8 @@ def table_profile(name: str, profile: dict, args) -> dict:
             p[k] = v
     if "missed_grasp" in spec["variants"]:  # evaluated since 2026-12-17: older records lack it
         p["variants"] = list(spec["variants"])
+        # The perturbation, and that reopening and grasping are counted from the forced miss on.
+        p["forced_miss"] = {"distance": 0.08, "near": 0.05, "counted": "after the miss"}
     entries = [t for r in spec["rows"].values() for t in r]
     if any(t["name"] == "CausalResample" and t.get("mode") != "online" for t in entries):
         p["causal"] = {"mode": "episode", "num_per_episode": CAUSAL[0]["num_per_episode"]}

@@ -123,11 +123,13 @@ def test_missed_grasp_rollouts_count_the_re_grasps_of_a_policy_that_retries():
     assert retried.perturbed == [True, True] and s["perturbed_rate"] == 1.0
     assert retried.signals["grasp_green"] == [True, True]  # grasped after all: at the cube's new place
     assert retried.regrasp == [True, True] and s["regrasp_rate_when_perturbed"] == 1.0
+    assert retried.reopened_after_miss == retried.grasped_after_miss == [True, True]
     assert s["reopened_rate_when_perturbed"] == 1.0
     stuck, s = rollouts(ScriptedGrasp(retry=False), "missed_grasp")
     assert stuck.perturbed == [True, True]
     assert stuck.signals["grasp_green"] == [False, False] and stuck.regrasp == [False, False]
     assert s["reopened_rate_when_perturbed"] == 0.0  # it never opens again
+    assert stuck.grasped_after_miss == [False, False] and s["regrasp_rate_when_perturbed"] == 0.0
 
 
 def test_missed_grasp_keeps_the_training_scenes_and_exists_wherever_an_object_is_grasped():

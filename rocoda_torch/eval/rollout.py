@@ -75,8 +75,11 @@ class RolloutResults:
     steps: list[int] = field(default_factory=list)
     signals: dict[str, list[bool]] = field(default_factory=dict)
     regrasp: list[bool] = field(default_factory=list)
-    perturbed: list[bool] = field(default_factory=list)  # missed_grasp: the first grasp was made to miss
-    reopened: list[bool] = field(default_factory=list)  # the gripper reopened after a closing that missed
+    # missed_grasp: the first grasp was made to miss; after that, the gripper commanded open again; after
+    # that, the object grasped (the grasp signal on).
+    perturbed: list[bool] = field(default_factory=list)
+    reopened_after_miss: list[bool] = field(default_factory=list)
+    grasped_after_miss: list[bool] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # the first rollout's frames, first camera
     env_steps: int = 0
     seconds: float = 0.0
@@ -94,7 +97,7 @@ class RolloutResults:
         if self.perturbed:
             out["perturbed_rate"] = float(np.mean(self.perturbed))
             hit = [i for i, p in enumerate(self.perturbed) if p]
-            for key, values in (("reopened", self.reopened), ("regrasp", self.regrasp)):
+            for key, values in (("reopened", self.reopened_after_miss), ("regrasp", self.grasped_after_miss)):
                 rate = float(np.mean([values[i] for i in hit])) if hit else math.nan
                 out[f"{key}_rate_when_perturbed"] = rate
         return out
@@ -227,6 +230,7 @@ def _run_batch(
             for env, i in zip(envs, indices, strict=True)
         ]
         holding = np.zeros(n, bool)
+        reopened, regrasped = np.zeros(n, bool), np.zeros(n, bool)
     history: deque[dict] = deque(maxlen=policy.obs_horizon)
     ensembler = TemporalEnsembler(policy.chunk, ensemble_k) if temporal_ensemble else None
     plan: torch.Tensor | None = None
@@ -258,6 +262,9 @@ def _run_batch(
             watches[j].update(actions[j][gripper_col], bool(signals.get(grasp_signal, False)))
             if misses:
                 holding[j] = bool(signals.get(miss_signal, False))
+                if misses[j].moved:  # counted from the forced miss on, not before it
+                    reopened[j] |= actions[j][miss_col] <= 0
+                    regrasped[j] |= reopened[j] and holding[j]
             if env.success():
                 success[j] = done[j] = True
                 steps[j] = t + 1
@@ -268,8 +275,10 @@ def _run_batch(
     for k, v in reached.items():
         out.signals.setdefault(k, []).extend(v.tolist())
     out.regrasp += [w.regrasped for w in watches]
-    out.reopened += [w.missed for w in watches]
     out.perturbed += [m.moved for m in misses]
+    if misses:
+        out.reopened_after_miss += reopened.tolist()
+        out.grasped_after_miss += regrasped.tolist()
 
 
 def _observe(policy: Policy, envs: list[TaskEnv], image_size, eval_image, device) -> dict:
