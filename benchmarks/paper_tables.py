@@ -8,9 +8,10 @@ rollouts, and keep one record per (table, row, seed) in a results store.
 
 A rerun skips the records the store already has (for the same profile: steps, sizes, rollouts); an
 interrupted run resumes its training from the last checkpoint of its run folder (`--work`); where a profile
-change touched only the evaluation (a new variant), a finished run of the same training config is evaluated
-again rather than trained again (the record says `train_reused_from`). Records are
-appended to `benchmarks/results/paper_tables.jsonl` as each (row, seed) finishes; commit it as it grows.
+change touched only the evaluation (a new variant), or where another table's row trained the very same
+config, that finished run is evaluated again rather than trained again (the record says `train_reused_from`
+and `train_reused_row`). Records are appended to `benchmarks/results/paper_tables.jsonl` as each
+(row, seed) finishes; commit it as it grows.
 `--device cuda` runs the same set on a GPU.
 """
 
@@ -363,12 +364,15 @@ def append_record(path: Path, record: dict) -> None:
 
 
 def trained_twin(records: list[dict], table_name: str, row: str, seed: int, cfg, device: str) -> dict | None:
-    """A record of this (table, row, seed) under another profile whose run trained this very config to
-    the end (a profile change that touched only the evaluation, e.g. a new variant): its training is
-    this one's, as training is deterministic, so its checkpoint is evaluated instead of trained again."""
+    """A record whose run trained this very config to the end: the same (table, row, seed) under a
+    profile that changed only the evaluation (e.g. a new variant), or another table's row with the same
+    data, policy and steps (scaling_lowdim's 200_plain is main_lowdim's mimicgen). Training is
+    deterministic, so that checkpoint is evaluated instead of trained again; this one's own record first."""
     want = json.loads(json.dumps(cfg.to_dict()))  # as train() wrote it
-    for r in reversed(records):
-        if (r["table"], r["row"], r["seed"], r.get("device")) != (table_name, row, seed, device):
+    own = [r for r in records if (r["table"], r["row"]) == (table_name, row)]
+    others = [r for r in records if (r["table"], r["row"]) != (table_name, row)]
+    for r in [*reversed(own), *reversed(others)]:
+        if (r["seed"], r.get("device")) != (seed, device):
             continue
         run = Path(r["run_dir"])
         try:
@@ -434,7 +438,14 @@ def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
         },
         "minutes": {"train": train_min, "eval": (time.perf_counter() - eval_started) / 60},
         "device": args.device,
-        **({"train_reused_from": twin["profile_digest"]} if twin is not None else {}),
+        **(
+            {
+                "train_reused_from": twin["profile_digest"],
+                "train_reused_row": f"{twin['table']}/{twin['row']}",
+            }
+            if twin is not None
+            else {}
+        ),
         "machine": machine(),
         "date": datetime.date.today().isoformat(),
     }
