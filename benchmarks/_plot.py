@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -57,6 +59,80 @@ def bar_chart(
     draw.line((left, top, left, y), fill=(120, 120, 120))
     if note:
         draw.text((12, y + 10), note, fill=(90, 90, 90), font=small)
+    IMAGES.mkdir(parents=True, exist_ok=True)
+    path = IMAGES / f"{name}.png"
+    tmp = path.with_name(f".{path.name}.partial")
+    img.save(tmp, format="PNG")
+    os.replace(tmp, path)
+    return path
+
+
+def line_chart(
+    name: str,
+    title: str,
+    xs: Sequence[float],
+    series: Sequence[tuple[str, Sequence[float | None], int, str]],
+    unit: str,
+    note: str = "",
+) -> Path:
+    """Lines over a logarithmic x axis, one point per x (None leaves it out); each series is (label, values,
+    colour index, style), style "solid", "thin" or "dashed" (e.g. the paper's numbers). Writes
+    docs/images/<name>.png atomically."""
+    if not xs or min(xs) <= 0:
+        raise ValueError(f"line_chart {name}: x values must be positive, got {list(xs)}")
+    font, small = ImageFont.load_default(size=15), ImageFont.load_default(size=13)
+    width, height = 960, 460
+    left, right, top, bottom = 70, 300, 48, 70 if note else 50
+    values = [v for _, ys, _, _ in series for v in ys if v is not None]
+    y_top = max(values, default=0.0) or 1.0
+    if unit == "%":
+        y_top = 100.0 if y_top > 50 else 10 * math.ceil(y_top / 10)
+    lx = [math.log10(x) for x in xs]
+    x_lo, x_hi = min(lx), max(lx)
+    x_span = (x_hi - x_lo) or 1.0
+
+    def px(i: int) -> float:
+        return left + (lx[i] - x_lo) / x_span * (width - left - right)
+
+    def py(v: float) -> float:
+        return top + (1 - v / y_top) * (height - top - bottom)
+
+    img = Image.new("RGB", (width, height), "white")
+    draw = ImageDraw.Draw(img)
+    draw.text((12, 12), title, fill="black", font=font)
+    for k in range(6):  # horizontal grid and y labels
+        v = y_top * k / 5
+        draw.line((left, py(v), width - right, py(v)), fill=(225, 225, 225))
+        draw.text((12, py(v) - 7), f"{v:.3g} {unit}", fill=(90, 90, 90), font=small)
+    for i, x in enumerate(xs):
+        draw.line((px(i), top, px(i), height - bottom), fill=(235, 235, 235))
+        draw.text((px(i) - 10, height - bottom + 6), f"{x:g}", fill=(60, 60, 60), font=small)
+    for n, (label, ys, colour_index, style) in enumerate(series):
+        if style not in ("solid", "thin", "dashed"):
+            raise ValueError(f"line_chart {name}: series {label!r} has style {style!r}")
+        colour = PALETTE[colour_index % len(PALETTE)]
+        dashed, line_width = style == "dashed", 3 if style == "solid" else 1
+        points = [(px(i), py(v)) for i, v in enumerate(ys) if v is not None]
+        for (x0, y0), (x1, y1) in itertools.pairwise(points):
+            if dashed:  # eight dashes a segment
+                for k in range(0, 16, 2):
+                    a, b = k / 16, (k + 1) / 16
+                    draw.line(
+                        (x0 + a * (x1 - x0), y0 + a * (y1 - y0), x0 + b * (x1 - x0), y0 + b * (y1 - y0)),
+                        fill=colour,
+                        width=2,
+                    )
+            else:
+                draw.line((x0, y0, x1, y1), fill=colour, width=line_width)
+        for x, y in points:
+            draw.ellipse((x - 4, y - 4, x + 4, y + 4), fill=colour)
+        ly = top + 8 + n * 22
+        x_key = width - right + 16
+        for a, b in [(0, 6), (11, 17), (22, 28)] if dashed else [(0, 28)]:  # the key, dashed as its line
+            draw.line((x_key + a, ly + 7, x_key + b, ly + 7), fill=colour, width=2 if dashed else line_width)
+        draw.text((width - right + 52, ly), label, fill="black", font=small)
+    if note:
+        draw.text((12, height - 24), note, fill=(90, 90, 90), font=small)
     IMAGES.mkdir(parents=True, exist_ok=True)
     path = IMAGES / f"{name}.png"
     tmp = path.with_name(f".{path.name}.partial")

@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _plot import bar_chart
+from _plot import bar_chart, line_chart
 from _report import machine, report, table
 
 from rocoda_torch.eval.config import TrainConfig
@@ -556,6 +556,56 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
     return "\n\n".join(parts), charts
 
 
+def scaling_curves(records: list[dict]) -> list[Path]:
+    """For each scaling table with records (its latest profile, as the report): success and the first
+    subtask against the number of demos, with and without counterfactuals, beside the paper's success."""
+    paths = []
+    for name, spec in TABLES.items():
+        if not name.startswith("scaling"):
+            continue
+        recs = [r for r in records if r["table"] == name]
+        if not recs:
+            continue
+        recs = [r for r in recs if r["profile_digest"] == recs[-1]["profile_digest"]]
+        sizes = sorted({int(row.split("_")[0]) for row in spec["rows"]})
+        first = make_task(spec["task"]).subtasks[0].signal
+        series = []
+        paper = PAPER.get(name.removesuffix("_lowdim"), {})
+        for colour, kind in enumerate(("causal", "plain")):
+            series.append(
+                (f"{kind}: success", [_row_pct(recs, f"{n}_{kind}", None) for n in sizes], colour, "solid")
+            )
+            if first:
+                subtask = [_row_pct(recs, f"{n}_{kind}", first) for n in sizes]
+                series.append((f"{kind}: {first}", subtask, colour, "thin"))
+            if paper:
+                series.append(
+                    (f"{kind}: success, paper", [paper.get(f"{n}_{kind}") for n in sizes], colour, "dashed")
+                )
+        policy = "low-dim" if not spec["cameras"] else "image"
+        paths.append(
+            line_chart(
+                f"paper_{name}_curve",
+                f"{name} ({spec['task']}, {policy} ACT): in-distribution % against source demos",
+                sizes,
+                series,
+                "%",
+                note="x: demos SE3Retarget generates from the 10 sources (log scale); dashed: the paper's",
+            )
+        )
+    return paths
+
+
+def _row_pct(records: list[dict], row: str, signal: str | None) -> float | None:
+    """A row's mean in-distribution success (signal None) or signal rate in %, None without records."""
+    ev = [r["eval"]["in_distribution"] for r in records if r["row"] == row]
+    if not ev:
+        return None
+    return 100 * float(
+        np.mean([e["success_rate"] if signal is None else e["signal_rates"].get(signal, 0) for e in ev])
+    )
+
+
 def _signal_pct(records: list[dict], signal: str) -> float:
     return 100 * float(
         np.mean([r["eval"]["in_distribution"]["signal_rates"].get(signal, 0) for r in records])
@@ -645,6 +695,7 @@ def main() -> None:
                 "%",
                 note="bars: task success; ': <signal>' bars: the first subtask reached",
             )
+        scaling_curves(records)
     report("paper_tables", "The paper's tables at CPU scale", body or "No records yet.", results, args.quick)
     if not args.quick and not results:
         for name in charts:
