@@ -175,6 +175,22 @@ def test_coda_baseline_resamples_every_step_without_a_physics_check(stack, env):
     assert sunk > sunk_in_sources and jumps > 0  # what the validated, coherent CausalResample never serves
 
 
+def test_coda_online_items_draw_only_their_frames(stack):
+    # Each step is its own counterfactual in CoDA: the action chunk's steps say nothing about the frames.
+    coda = CausalResample(mode="online", validate=False, coherent=False).prepare(stack)
+    changed = 0
+    for index in range(20):
+        ep = stack[index % len(stack)]
+        t = 10 + index
+        kw = {"seed": 0, "epoch": 0, "index": index}
+        chunk = coda.draw(ep.name, [t - 1, t], through=t + 19, **kw)
+        shown = coda.draw(ep.name, [t - 1, t], **kw)
+        assert chunk.covered is None
+        assert np.array_equal(chunk.states, shown.states)
+        changed += not np.array_equal(chunk.states, np.asarray(ep.states)[[t - 1, t]])
+    assert changed > 0
+
+
 def test_settle_verdicts_computed_once_travel_to_workers_and_change_no_draw(stack):
     import pickle
 

@@ -206,9 +206,17 @@ class CounterfactualSampler:
         # result, whatever the order of draws or the process.
         # Shared with the transform that owns this sampler, so that verdicts computed in one process (the
         # Dataset's, before its workers start) travel to the others.
+        self._resampleable_cache: dict[tuple, list[Partition]] = {}
         self._settle_cache: dict[tuple[str, int, Partition, str], Verdict] = (
             {} if settle_cache is None else settle_cache
         )
+
+    def _resampleable(self, phase_tuples) -> list[Partition]:
+        """`graphs.resampleable`, once per set of phase combinations (it runs for every online item)."""
+        key = tuple(sorted({tuple(p) for p in phase_tuples}))
+        if key not in self._resampleable_cache:
+            self._resampleable_cache[key] = self.graphs.resampleable(key)
+        return list(self._resampleable_cache[key])
 
     def donors(self, source: str) -> list[str]:
         """The demos `source` may take partitions and finger openings from, in the comparable order."""
@@ -239,19 +247,23 @@ class CounterfactualSampler:
         step from the first frame to it, not only at the frames shown: the arm is taught to drive through
         those states. The states returned are the frames'."""
         frames = np.asarray(frames, dtype=np.int64)
+        if not self.coherent:
+            # CoDA draws every step on its own: a step between the frames would be another counterfactual
+            # than theirs, so nothing it could show holds for the item (`through` is moot), and none is drawn.
+            through = None
         last = int(frames.max()) if through is None else max(int(frames.max()), int(through))
         rows = np.arange(int(frames.min()), last + 1) if through is not None else frames
         keys = {self.segments[source][self.frame_segment[source][t]].phases for t in rows}
         stat_key = self.segments[source][self.frame_segment[source][frames[-1]]].phases
         cf = Counterfactual(source, rows, self.states[source][rows].copy())
         if self.coherent:
-            self._fill(cf, self.graphs.resampleable(keys), 0, len(rows), rng, stat_key)
+            self._fill(cf, self._resampleable(keys), 0, len(rows), rng, stat_key)
             if self._fingers and len(keys) == 1:  # one joint segment: one donor's finger motion throughout
                 self._fill_fingers(cf, 0, len(rows), rng)
         else:
             for r, t in enumerate(rows):
                 seg = self.segments[source][self.frame_segment[source][t]]
-                self._fill(cf, self.graphs.resampleable([seg.phases]), r, r + 1, rng, seg.phases)
+                self._fill(cf, self._resampleable([seg.phases]), r, r + 1, rng, seg.phases)
         if through is not None:
             picked = frames - rows[0]
             covered = cf.states
@@ -268,7 +280,7 @@ class CounterfactualSampler:
         cf.origins.update({f"{arm}.fingers": [("", t) for t in range(T)] for arm in self._fingers})
         previous: dict[Partition, str] = {}
         for seg in self.segments[source]:
-            parts = self.graphs.resampleable([seg.phases])
+            parts = self._resampleable([seg.phases])
             if not self.coherent:  # every step on its own (CoDA)
                 for t in range(seg.start, seg.end):
                     self._fill(cf, parts, t, t + 1, rng, seg.phases)

@@ -306,7 +306,8 @@ class CausalResample:
     ) -> np.ndarray:
         """Counterfactual states (len(frames), S) of frames of one source episode, for item `index` of
         epoch `epoch`: the same arguments give the same states in any process. `through`: the last source
-        step of the item's action chunk; the counterfactual is validated at every step up to it."""
+        step of the item's action chunk; the counterfactual is validated at every step up to it (coherent
+        draws; CoDA's, every step its own, draw the frames only)."""
         return self.draw(source, frames, seed=seed, epoch=epoch, index=index, through=through).states
 
     def draw(
