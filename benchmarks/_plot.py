@@ -59,12 +59,7 @@ def bar_chart(
     draw.line((left, top, left, y), fill=(120, 120, 120))
     if note:
         draw.text((12, y + 10), note, fill=(90, 90, 90), font=small)
-    IMAGES.mkdir(parents=True, exist_ok=True)
-    path = IMAGES / f"{name}.png"
-    tmp = path.with_name(f".{path.name}.partial")
-    img.save(tmp, format="PNG")
-    os.replace(tmp, path)
-    return path
+    return _save(img, name)
 
 
 def line_chart(
@@ -133,6 +128,11 @@ def line_chart(
         draw.text((width - right + 52, ly), label, fill="black", font=small)
     if note:
         draw.text((12, height - 24), note, fill=(90, 90, 90), font=small)
+    return _save(img, name)
+
+
+def _save(img: Image.Image, name: str) -> Path:
+    """docs/images/<name>.png, written whole or not at all."""
     IMAGES.mkdir(parents=True, exist_ok=True)
     path = IMAGES / f"{name}.png"
     tmp = path.with_name(f".{path.name}.partial")
