@@ -77,6 +77,29 @@ def test_second_construction_reuses_and_a_changed_config_rebuilds(built, demos, 
         AugmentedDemoDataset(demos, pipeline(num=3), cameras=["agentview"], cache_dir=cache, progress=False)
 
 
+def test_a_shorter_pipelines_cache_shares_its_stages_both_ways(built, demos, tmp_path):
+    ds, _ = built  # the same episode stages, built on their own in another cache
+    two = [SE3Retarget(4), CausalResample(num_per_episode=1)]
+    kw = {"progress": False}
+    # The MimicGen-style pipeline first: the longer one takes its SE3Retarget stage from it.
+    short = AugmentedDemoDataset(demos, two[:1], cache_dir=tmp_path / "a", **kw)
+    long = AugmentedDemoDataset(demos, two, cache_dir=tmp_path / "a", **kw)
+    assert (long.build_log["adopted_stages"], long.build_log["built_stages"]) == ([0], [1])
+    assert (long.cache.dir / "stage_0.hdf5").stat().st_ino == (short.cache.dir / "stage_0.hdf5").stat().st_ino
+    assert len(long.episodes) == len(ds.episodes)
+    for a, b in zip(long.episodes, ds.episodes, strict=True):
+        assert a.name == b.name and np.array_equal(a.states, b.states)
+        assert np.array_equal(a.actions, b.actions)
+    # The longer pipeline first: the shorter one's cache is complete once it is built.
+    long = AugmentedDemoDataset(demos, two, cache_dir=tmp_path / "b", **kw)
+    assert long.build_log["built_stages"] == [0, 1]
+    short_again = AugmentedDemoDataset(demos, two[:1], cache_dir=tmp_path / "b", **kw)
+    assert short_again.build_log["built_stages"] == [] and short_again.cache.complete
+    assert [e.name for e in short_again.episodes] == [e.name for e in short.episodes]
+    for a, b in zip(short_again.episodes, short.episodes, strict=True):
+        assert np.array_equal(a.states, b.states)
+
+
 def test_an_interrupted_build_resumes_and_never_looks_complete(demos, tmp_path, monkeypatch):
     original = CausalResample.generate
 
@@ -87,8 +110,11 @@ def test_an_interrupted_build_resumes_and_never_looks_complete(demos, tmp_path, 
     stages = [SE3Retarget(2), CausalResample(num_per_episode=1)]
     with pytest.raises(KeyboardInterrupt):
         AugmentedDemoDataset(demos, stages, cache_dir=tmp_path, progress=False)
-    (folder,) = list(tmp_path.iterdir())
-    assert (folder / "stage_0.hdf5").exists() and not (folder / "manifest.json").exists()
+    # Two folders: the interrupted pipeline's, and SE3Retarget(2) alone's, made whole from its stage 0.
+    folders = list(tmp_path.iterdir())
+    (folder,) = [f for f in folders if not (f / "manifest.json").exists()]
+    assert len(folders) == 2
+    assert (folder / "stage_0.hdf5").exists()
     assert not list(folder.glob("stage_1*")) and not list(folder.glob(".*partial*"))
 
     def refuse(*args, **kwargs):

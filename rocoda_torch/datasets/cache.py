@@ -1,8 +1,10 @@
 """The cache of validated episodes: one folder per (source content, episode-stage configuration, seed),
 one robomimic HDF5 file per completed stage (states, actions, low-dim observations, datagen_info: no camera
 frames), so a second construction reuses it, a changed configuration builds anew, and an interrupted build
-resumes after its last completed stage. Every file is written under a temporary name and renamed when
-complete, and the manifest is written last: a folder without one is never taken as a finished cache.
+resumes after its last completed stage. A stage that a shorter pipeline's cache already holds (the same
+source, stage configurations up to it and seed) is taken from there rather than built again. Every file is
+written under a temporary name and renamed when complete, and the manifest is written last: a folder
+without one is never taken as a finished cache.
 Each stage's marker holds its file's size and SHA-256: a stage file damaged afterwards (a partial copy, a
 full disk, an edit) is found on load, reported with a warning and rebuilt from the stage before it.
 
@@ -19,6 +21,7 @@ import fcntl
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 import warnings
@@ -89,6 +92,24 @@ class EpisodeCache:
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)
 
+    @contextlib.contextmanager
+    def lock_if_free(self):
+        """The key's build lock if nobody holds it: yields True holding it, False (not waiting) otherwise."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                yield False
+                return
+            try:
+                yield True
+            finally:
+                fcntl.flock(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
+
     @property
     def manifest(self) -> Path:
         return self.dir / "manifest.json"
@@ -97,7 +118,7 @@ class EpisodeCache:
         """Stage i's episodes if it completed (its file and its marker both exist) and its file is sound,
         else None (a damaged stage is removed, with a warning, so that the build makes it again)."""
         path = self.stage_file(i)
-        if not (path.exists() and self._marker(i).exists()):
+        if not self.stage_exists(i):
             return None
         problem = self._damage(i)
         if problem is None:
@@ -128,9 +149,39 @@ class EpisodeCache:
             return "its SHA-256 differs from the one the build recorded"
         return None
 
+    def stage_exists(self, i: int) -> bool:
+        """Stage i completed here (its file and marker written; soundness is checked on load)."""
+        return self.stage_file(i).exists() and self._marker(i).exists()
+
+    def adopt_stage(self, i: int, other: EpisodeCache) -> bool:
+        """Take stage i from another cache whose first i + 1 stages are this one's (the same source, stage
+        configurations and seed: a shorter pipeline's cache, e.g. SE3Retarget alone before SE3Retarget +
+        CausalResample), hard-linked where the filesystem allows, copied otherwise; its marker last, so
+        that an interrupted adoption is no stage. False (nothing written) when the other has no sound
+        stage i."""
+        if other.dir == self.dir or not other.stage_exists(i):
+            return False
+        if other._damage(i) is not None:
+            return False
+        with self._writing(f"stage {i}"):
+            self.dir.mkdir(parents=True, exist_ok=True)
+            tmp = self.stage_file(i).with_name(f".{self.stage_file(i).name}.partial-{os.getpid()}")
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            try:
+                os.link(other.stage_file(i), tmp)
+            except OSError:
+                shutil.copyfile(other.stage_file(i), tmp)
+            os.replace(tmp, self.stage_file(i))
+            marker = json.loads(other._marker(i).read_text())
+            marker["adopted_from"] = other.key
+            _atomic_write(self._marker(i), json.dumps(marker, default=str, indent=1))
+        return True
+
     def stage_report(self, i: int) -> dict[str, Any]:
-        """What stage i reported when it was built (its file's digest aside)."""
-        return {k: v for k, v in json.loads(self._marker(i).read_text()).items() if k != "file"}
+        """What stage i reported when it was built (its file's digest and where it was adopted from aside)."""
+        marker = json.loads(self._marker(i).read_text())
+        return {k: v for k, v in marker.items() if k not in ("file", "adopted_from")}
 
     def save_stage(self, i: int, episodes: EpisodeSet, report: dict[str, Any]) -> EpisodeSet:
         with self._writing(f"stage {i}"):

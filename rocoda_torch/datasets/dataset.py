@@ -157,10 +157,12 @@ class AugmentedDemoDataset(Dataset):
         self, source: EpisodeSet, cache_dir, num_workers: int, progress: bool, backend: Backend | None = None
     ) -> tuple[EpisodeSet, list[dict[str, Any]]]:
         stages = self.transforms.of_stage("episode")
-        key = cache_key(fingerprint(source), [t.config() for t in stages], self.seed)
+        configs = [t.config() for t in stages]
+        source_print = fingerprint(source)
+        key = cache_key(source_print, configs, self.seed)
         cache = EpisodeCache(cache_dir, key)
         self.cache = cache
-        self.build_log: dict[str, Any] = {"built_stages": [], "waited_s": 0.0}
+        self.build_log: dict[str, Any] = {"built_stages": [], "adopted_stages": [], "waited_s": 0.0}
         if not stages:
             return source, []
         with contextlib.ExitStack() as stack:
@@ -168,7 +170,15 @@ class AugmentedDemoDataset(Dataset):
                 self.build_log["waited_s"] = stack.enter_context(cache.build_lock(announce=progress))
             current, reports = source, []
             for i, t in enumerate(stages):
+                # The pipeline that ends with this stage has the same episodes up to here (the same
+                # source, configurations and seed): its cache and this one share them both ways.
+                shorter = None
+                if i < len(stages) - 1:
+                    shorter = EpisodeCache(cache_dir, cache_key(source_print, configs[: i + 1], self.seed))
                 cached = cache.load_stage(i)
+                if cached is None and shorter is not None and cache.adopt_stage(i, shorter):
+                    cached = cache.load_stage(i)
+                    self.build_log["adopted_stages"].append(i)
                 if cached is not None:
                     current = cached
                     reports.append(cache.stage_report(i))
@@ -178,9 +188,20 @@ class AugmentedDemoDataset(Dataset):
                 bar.close()
                 reports.append(summary)
                 self.build_log["built_stages"].append(i)
+                if shorter is not None and not shorter.complete:
+                    self._publish(shorter, cache, i, reports, len(current))
             if not cache.complete:
                 cache.finish({"key": key, "stages": reports, "episodes": len(current)})
         return current, reports
+
+    @staticmethod
+    def _publish(shorter: EpisodeCache, cache: EpisodeCache, i: int, reports: list, episodes: int) -> None:
+        """Stages 0..i into the cache of the pipeline that ends with stage i (a table's RoCoDA row before
+        its MimicGen row), unless someone is building it right now (they will finish it themselves)."""
+        with shorter.lock_if_free() as free:
+            if free and not shorter.complete:
+                if all(shorter.stage_exists(j) or shorter.adopt_stage(j, cache) for j in range(i + 1)):
+                    shorter.finish({"key": shorter.key, "stages": reports[: i + 1], "episodes": episodes})
 
     def _warm_up(self, t, num_workers: int, backend: Backend | None) -> None:
         """An online transform's settle verdicts: those an earlier construction kept beside the episode
