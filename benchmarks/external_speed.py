@@ -126,6 +126,7 @@ def main() -> None:
     per_episode = 1 if args.quick else 4
     rows, results, chart = [], {}, {"cf": [], "se3": []}
     breakdown = []
+    worst_drift = 0.0
     for robot in robots:
         episodes = read_robomimic(FIXTURES / f"stack_{robot}.hdf5")
         env = make_env(episodes)
@@ -135,7 +136,8 @@ def main() -> None:
         cf = counterfactual_rate(episodes, per_episode)
         faces = int(env.model.nmeshface)
         r = SE3Retarget(attempts, mode="attempts").retargeter(episodes.without_frames())
-        trials, elapsed, bare = timed_trials(r, attempts, episodes)
+        trials, elapsed, bare, drift = timed_trials(r, attempts)
+        worst_drift = max(worst_drift, drift)
         wins = sum(t.success for t in trials)
         causes = Counter(t.cause for t in trials if not t.success)
         # The same trials under MimicGen's rule (success at any step, the task need not hold at the end).
@@ -181,7 +183,9 @@ def main() -> None:
         "library's operational-space controller on the file's torque-driven arm, success = the sources' end "
         "configuration holding at the last state (and, beside it, reached at any step: MimicGen's rule, "
         "the same trials run again); no rendering. 'ours / bare physics' is the time of the "
-        "trials over plain `mj_step` for the same number of control steps on the same model.\n"
+        "trials over plain `mj_step` doing the same physics: every control step replayed from the state it "
+        "started from with the torques the controller applied at each substep (the replay reproduces the "
+        f"trials' joint positions to {worst_drift:.0e}).\n"
         "- re-render: mean |re-render - recorded frame| over every 5th recorded state, both cameras, grey "
         "levels 0-255, posed one physics step back as robosuite 1.5 renders. The floor plane's uniform "
         "texture is laid out differently by MuJoCo 4 than by the MuJoCo 3.3.7 that recorded the files, so "

@@ -9,6 +9,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
+import itertools
 import time
 from collections import Counter
 
@@ -22,33 +23,92 @@ from rocoda_torch.sim.tasks import TASKS
 from rocoda_torch.transforms.se3_retarget import SE3Retarget
 
 
-def bare_physics_seconds(model: mujoco.MjModel, states: np.ndarray, substeps: int, steps: int) -> float:
-    """Time of `steps` control steps of plain mj_step on the same model, measured from the recorded
-    states of the trials (the same contacts as the trials had), with the actuators holding the joints."""
+def recorded_physics(r, attempts: int) -> list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """The physics the trials (0, i), i < attempts, ran: per trial, for every control step, the positions
+    and velocities it started from and the controls of each of its physics substeps. The seeded trials are
+    run again with a recorder on the env, so that the timed run carries no recording."""
+    env = r.env
+    d = env.scene.data
+    trial: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    controls: list[np.ndarray] = []
+    original_step = env.step
+    torque_driven = list(env._substepped)
+    originals = {id(c): c.substep for c in torque_driven}
+
+    def step(action):
+        start = (d.qpos.copy(), d.qvel.copy())
+        controls.clear()
+        original_step(action)
+        # Position servos hold one control over the step's substeps; torque-driven arms set one each.
+        applied = np.array(controls) if controls else np.repeat(d.ctrl[None], env.substeps, axis=0)
+        trial.append((*start, applied))
+
+    def recorder(ctrl):
+        def substep():
+            originals[id(ctrl)]()
+            if ctrl is torque_driven[-1]:  # every arm has set its torques for this substep
+                controls.append(d.ctrl.copy())
+
+        return substep
+
+    trials = []
+    env.step = step
+    for ctrl in torque_driven:
+        ctrl.substep = recorder(ctrl)
+    try:
+        for i in range(attempts):
+            trial = []
+            r.attempt(0, i)
+            trials.append(trial)
+    finally:
+        del env.step
+        for ctrl in torque_driven:
+            del ctrl.substep
+    return trials
+
+
+def _replay(model, d, qpos, qvel, controls, physics: bool = True) -> None:
+    d.qpos[:] = qpos
+    d.qvel[:] = qvel
+    d.qacc_warmstart[:] = 0.0  # as the env clears it at every control step
+    for ctrl in controls:
+        d.ctrl[:] = ctrl
+        if physics:
+            mujoco.mj_step(model, d)
+
+
+def bare_physics_seconds(model: mujoco.MjModel, trials: list) -> tuple[float, float]:
+    """Time of plain `mj_step` doing the trials' physics: every control step from the state it started
+    from, each substep with the controls the trials applied; the loop's own cost (setting the controls)
+    is timed apart and taken off. With it, the largest joint-position difference between the replay and
+    the trials' own next states (0: the very same physics)."""
     d = mujoco.MjData(model)
-    nq = model.nq
-    held = [(a, model.jnt_qposadr[model.actuator_trnid[a, 0]]) for a in range(model.nu)]
+    steps = [step for trial in trials for step in trial]
     start = time.perf_counter()
-    for state in states:
-        d.qpos[:] = state[1 : 1 + nq]
-        d.qvel[:] = state[1 + nq :]
-        for a, q in held:
-            d.ctrl[a] = d.qpos[q]
-        mujoco.mj_step(model, d, nstep=substeps)
-    return (time.perf_counter() - start) * steps / len(states)
+    for step in steps:
+        _replay(model, d, *step)
+    physics = time.perf_counter() - start
+    start = time.perf_counter()
+    for step in steps:
+        _replay(model, d, *step, physics=False)
+    loop = time.perf_counter() - start
+    drift = 0.0
+    for trial in trials:
+        for step, following in itertools.pairwise(trial):
+            _replay(model, d, *step)
+            drift = max(drift, float(np.abs(d.qpos - following[0]).max()))
+    return physics - loop, drift
 
 
-def timed_trials(r, attempts: int, demos) -> tuple[list, float, float]:
-    """Trials (0, i) for i < attempts of a Retargeter: the trials, their time, and the bare mj_step time of
-    the same number of control steps (from the successful trials' recorded states)."""
+def timed_trials(r, attempts: int) -> tuple[list, float, float, float]:
+    """Trials (0, i) for i < attempts of a Retargeter: the trials, their time, the time of bare `mj_step`
+    doing the same physics, and how far that replay strays from the trials' states (see
+    `bare_physics_seconds`)."""
     start = time.perf_counter()
     trials = [r.attempt(0, i) for i in range(attempts)]
     elapsed = time.perf_counter() - start
-    steps = sum(t.steps for t in trials)
-    kept = [t.episode.states for t in trials if t.success]
-    # With no success, the source demos' states stand in (the same scene, the same kinds of contact).
-    recorded = np.concatenate(kept or [np.asarray(ep.states) for ep in demos])
-    return trials, elapsed, bare_physics_seconds(r.env.model, recorded, r.env.substeps, steps)
+    bare, drift = bare_physics_seconds(r.env.model, recorded_physics(r, attempts))
+    return trials, elapsed, bare, drift
 
 
 def main() -> None:
@@ -59,6 +119,7 @@ def main() -> None:
     attempts = 10 if args.quick else 50
     tasks = ["stack_three"] if args.quick else sorted(TASKS)
     rows, results, chart = [], {}, {"rate": [], "speed": []}
+    worst_drift = 0.0
     # The insertion tasks also without action noise: MimicGen's default noise (0.05 of the delta scale, about
     # 2.5 mm a step) is of the order of their 3-4 mm clearances.
     runs = [(name, {}) for name in tasks]
@@ -74,7 +135,8 @@ def main() -> None:
         label = name + "".join(f" ({k} {v})" for k, v in extra.items())
         suffix = "_noise0" if extra else ""
         r = se3.retargeter(demos)
-        trials, elapsed, bare = timed_trials(r, attempts, demos)
+        trials, elapsed, bare, drift = timed_trials(r, attempts)
+        worst_drift = max(worst_drift, drift)
         steps = sum(t.steps for t in trials)
         wins = sum(t.success for t in trials)
         causes = Counter(t.cause for t in trials if not t.success)
@@ -100,8 +162,10 @@ def main() -> None:
         f"10 expert source demos per task (seed 0), {attempts} attempted trials each (seeds (0, i)), delta "
         f"end-effector actions, default settings (nearest-object source selection among the top 3, one "
         f"source demo per trial, boundary offsets 10-20 steps, action noise 0.05); one process, {pinned}, "
-        "no rendering. 'ours / bare physics' is the time of the trials over the time of plain `mj_step` for "
-        "the same number of control steps on the same model, started from the trials' recorded states.\n\n"
+        "no rendering. 'ours / bare physics' is the time of the trials over the time of plain `mj_step` "
+        "doing the same physics: every control step of the trials replayed from the state it started from "
+        "with the controls the trials applied at each substep (the replay reproduces the trials' joint "
+        f"positions to {worst_drift:.0e}).\n\n"
         + table(
             ["task", "successes", "rate", "trials / s", "steps / trial", "ours / bare physics", "failures"],
             rows,

@@ -136,7 +136,6 @@ class ArmController:
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._jac = np.zeros((6, m.nv))  # translation rows, then rotation rows (torque drive)
-        self._pair = np.zeros((2, 6, 6))
         self._mass = np.zeros((m.nv, m.nv))
         self._mass_idx = (self.dof_idx[:, None] * m.nv + self.dof_idx[None, :]).ravel()  # the arm's block
         self._scratch = mujoco.MjData(m)  # for absolute-pose IK iterations, never stepped
@@ -145,9 +144,18 @@ class ArmController:
         self.gripper_goal = -1.0
         self.gripper_now = -1.0  # the gripper command actually applied (moves at gripper_speed)
         self.refresh_every = REFRESH_EVERY  # torque drive: substeps between two computations of its matrices
-        self._law: tuple[np.ndarray, np.ndarray] | None = None
+        self._law: np.ndarray | None = None
+        self._inputs: tuple[np.ndarray, ...] | None = None  # bound on the first torque substep
+        self._ctrl_view: np.ndarray | None = None
+        self._pair = np.zeros((2, 6, 6))
         self._rot_error = _rotation_error_matrix(np.eye(3))
         self._substep_count = 0
+
+    def __getstate__(self) -> dict:
+        # The state views are views of this scene's MjData: a copy or a pickle binds its own afresh.
+        state = self.__dict__.copy()
+        state["_inputs"] = state["_ctrl_view"] = None
+        return state
 
     # ---- reading -------------------------------------------------------------------------------------
     def joint_positions(self, data: mujoco.MjData | None = None) -> np.ndarray:
@@ -239,48 +247,75 @@ class ArmController:
         self._substep_count = 0
         self._law = None
         self._rot_error = _rotation_error_matrix(self.goal[:3, :3])  # the goal holds for the whole step
+        if self._inputs is None:
+            self._bind_state_views()
+
+    def _bind_state_views(self) -> None:
+        """Views of the state entries the torque law reads at every substep, and of the controls it sets:
+        MjData's arrays never move, so the views are taken once and read without indexing each time."""
+        d = self.scene.data
+        views = [d.site_xpos[self.site], d.site_xmat[self.site]]
+        gather = [self._q, self._v, self._v]
+        self._inputs_direct = all(isinstance(i, slice) for i in gather)
+        if self._inputs_direct:
+            views += [d.qpos[self._q], d.qvel[self._v], d.qfrc_bias[self._v]]
+        self._inputs = (*views, np.ones(1))
+        self._z = np.empty(12 + 3 * self.dof + 1)
+        self._tau = np.empty(self.dof)
+        self._ctrl_view = d.ctrl[self._act] if isinstance(self._act, slice) else None
+
+    def _state_vector(self) -> np.ndarray:
+        """z = (tool position, tool rotation matrix, joint positions, joint velocities, bias forces, 1)."""
+        if self._inputs_direct:
+            return np.concatenate(self._inputs, out=self._z)
+        d = self.scene.data
+        xpos, xmat, one = self._inputs
+        return np.concatenate((xpos, xmat, d.qpos[self._q], d.qvel[self._v], d.qfrc_bias[self._v], one))
 
     def substep(self) -> None:
         """Torques of a torque-driven arm for the next physics substep."""
         tau = self._torques()
         np.maximum(tau, self._tau_lo, out=tau)  # two ufuncs: cheaper than np.clip's wrapper
-        np.minimum(tau, self._tau_hi, out=tau)
         if self._geared:
+            np.minimum(tau, self._tau_hi, out=tau)
             tau /= self._gear
-        self.scene.data.ctrl[self._act] = tau
+            self.scene.data.ctrl[self._act] = tau
+        elif self._ctrl_view is not None:
+            np.minimum(tau, self._tau_hi, out=self._ctrl_view)
+        else:
+            np.minimum(tau, self._tau_hi, out=tau)
+            self.scene.data.ctrl[self._act] = tau
 
     def _torques(self) -> np.ndarray:
-        """The torque law at this substep: `W z + c + bias`, z = (tool position, tool rotation matrix,
-        joint positions, joint velocities) read from the state, the bias forces (gravity, Coriolis) from
-        MuJoCo. One concatenation and one product: it runs at every physics substep.
+        """The torque law at this substep: one product `W z`, z the state vector of `_state_vector` (the
+        tool pose, joint positions and velocities and the bias forces, gravity and Coriolis, as MuJoCo
+        computed them for this substep, and a 1 for the constant part). It runs at every physics substep.
 
-        The pose and orientation errors are exactly linear in z for a fixed goal; W and c hold the
+        The pose and orientation errors are exactly linear in z for a fixed goal; W holds the
         state-dependent matrices (mass matrix, Jacobian, task-space inertia), which robosuite's OSC_POSE
         recomputes at every substep. Their computation is most of the controller's cost and they change
         little over a few 2 ms substeps, so they are refreshed every `refresh_every` substeps (1: at
         every one, as robosuite)."""
-        d = self.scene.data
+        if self._inputs is None:
+            self._bind_state_views()
         if self._law is None or self._substep_count % self.refresh_every == 0:
-            self._law = self._law_matrices()
+            self._law = self._law_matrix()
         self._substep_count += 1
-        W, c = self._law
-        z = np.concatenate((d.site_xpos[self.site], d.site_xmat[self.site], d.qpos[self._q], d.qvel[self._v]))
-        tau = W @ z
-        tau += c
-        tau += d.qfrc_bias[self._v]
-        return tau
+        return np.matmul(self._law, self._state_vector(), out=self._tau)
 
-    def _law_matrices(self) -> tuple[np.ndarray, np.ndarray]:
-        """(W, c) of the torque law at the current state (see `_torques`)."""
+    def _law_matrix(self) -> np.ndarray:
+        """W of the torque law at the current state (see `_torques`), its columns in the order of z."""
         m, d = self.scene.model, self.scene.data
         n, dof = self.dof, self.dof_idx
         _full_mass(m, d, self._mass)
         M = self._mass.take(self._mass_idx).reshape(n, n)
-        W = np.zeros((n, 12 + 2 * n))
+        W = np.zeros((n, 12 + 3 * n + 1))
+        W[:, 12 + 2 * n : 12 + 3 * n] = self._eye  # the bias forces, compensated
         if self.joint_goal is not None:  # M (kp (q_goal - q) - kd qd)
             W[:, 12 : 12 + n] = -JOINT_KP * M
-            W[:, 12 + n :] = -2.0 * np.sqrt(JOINT_KP) * M
-            return W, JOINT_KP * (M @ self.joint_goal)
+            W[:, 12 + n : 12 + 2 * n] = -2.0 * np.sqrt(JOINT_KP) * M
+            W[:, -1] = JOINT_KP * (M @ self.joint_goal)
+            return W
         mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self.site)
         J = self._jac[:, dof]
         X = np.linalg.solve(M, J.T)  # M^-1 J^T
@@ -304,9 +339,9 @@ class ArmController:
         W[:, :3] = -A[:, :3]
         W[:, 3:12] = A[:, 3:] @ self._rot_error
         W[:, 12 : 12 + n] = -OSC_NULL_KP * null
-        W[:, 12 + n :] = -(kd / OSC_KP) * (A @ J) - 2.0 * np.sqrt(OSC_NULL_KP) * null
-        c = A[:, :3] @ self.goal[:3, 3] + OSC_NULL_KP * (null @ self.q_rest)
-        return W, c
+        W[:, 12 + n : 12 + 2 * n] = -(kd / OSC_KP) * (A @ J) - 2.0 * np.sqrt(OSC_NULL_KP) * null
+        W[:, -1] = A[:, :3] @ self.goal[:3, 3] + OSC_NULL_KP * (null @ self.q_rest)
+        return W
 
     # ---- inverse kinematics ----------------------------------------------------------------------------
     def _ik_step(self, data: mujoco.MjData, q: np.ndarray, goal: np.ndarray) -> np.ndarray:
