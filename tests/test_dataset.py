@@ -290,13 +290,24 @@ def test_frame_cache_serves_the_rendered_frames(demos, tmp_path):
     }
     rendered = AugmentedDemoDataset(demos, [], **kwargs)
     cached = AugmentedDemoDataset(demos, [], frame_cache=True, **kwargs)
-    assert cached.frames_path.exists() and not list(tmp_path.rglob(".*partial*"))
+    (path,) = cached.frame_paths.values()
+    assert path.exists() and not list(tmp_path.rglob(".*partial*"))
     for i in (0, 1, 50, len(cached) - 1):  # padded windows (repeated rows) included
         assert torch.equal(
             cached.canonical_item(i)["images"]["agentview"], rendered.canonical_item(i)["images"]["agentview"]
         )
     batch = next(iter(DataLoader(cached, batch_size=4, num_workers=2)))
     assert batch["images"]["agentview"].shape == (4, 3, 3, SIZE, SIZE)
+    # A second camera set over the same episodes renders only the camera it adds.
+    first_render = path.stat().st_mtime_ns
+    both = {**kwargs, "cameras": ["agentview", "robot0_eye_in_hand"]}
+    two = AugmentedDemoDataset(demos, [], frame_cache=True, **both)
+    assert two.frame_paths["agentview"] == path and path.stat().st_mtime_ns == first_render
+    rendered_two = AugmentedDemoDataset(demos, [], **both)
+    for i in (0, len(two) - 1):
+        served, expected = two.canonical_item(i)["images"], rendered_two.canonical_item(i)["images"]
+        for cam in both["cameras"]:
+            assert torch.equal(served[cam], expected[cam])
     with pytest.raises(ValueError, match="frame_cache cannot be combined with an online CausalResample"):
         AugmentedDemoDataset(demos, [CausalResample(mode="online")], frame_cache=True, **kwargs)
 

@@ -339,7 +339,7 @@ def test_a_keypoint_image_policy_trains_on_a_frame_cache_and_acts(tmp_path):
     summary = train(cfg, tmp_path / "kp", progress=False)
     assert summary["steps"] == 4 and math.isfinite(summary["final_loss"])
     dataset = build_dataset(cfg, progress=False)
-    assert dataset.frames_path is not None and dataset.frames_path.is_file()
+    assert dataset.frame_paths is not None and all(p.is_file() for p in dataset.frame_paths.values())
     ckpt = load_checkpoint(summary["checkpoint"])
     assert ckpt["policy_config"]["backbone"] == "keypoints"
     policy = policy_from_checkpoint(ckpt)

@@ -16,6 +16,7 @@ import contextlib
 import os
 import warnings
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import mujoco
@@ -150,7 +151,8 @@ class AugmentedDemoDataset(Dataset):
         )
         self.stats = compute_stats(self.episodes, self.obs_keys)
         self._table()  # made here, so that forked workers share it
-        self.frames_path = self._build_frame_cache(cache_dir, progress) if frame_cache else None
+        # camera -> its frame cache file, when frame_cache is on
+        self.frame_paths = self._build_frame_cache(progress) if frame_cache else None
 
     # ---- construction --------------------------------------------------------------------------------
     def _build(
@@ -231,47 +233,54 @@ class AugmentedDemoDataset(Dataset):
         summary = {"transform": type(t).__name__, "episodes": len(out), "report": _report_dict(report)}
         return cache.save_stage(i, out, summary), summary
 
-    def _build_frame_cache(self, cache_dir, progress: bool):
-        """Render every frame of every episode for the chosen cameras once, into an HDF5 file next to the
-        episode cache, for users who prefer disk to CPU. Frames of online counterfactuals differ for every
-        item, so the two do not combine."""
+    def _build_frame_cache(self, progress: bool) -> dict[str, Path]:
+        """Render every frame of every episode once, into one HDF5 file per camera and image size next to
+        the episode cache, for users who prefer disk to CPU; the cameras whose file exists (made by a
+        Dataset over the same episodes with other cameras, say) are not rendered again. Frames of online
+        counterfactuals differ for every item, so the two do not combine."""
         if self.transforms.of_stage("online"):
             raise ValueError(
                 "frame_cache cannot be combined with an online CausalResample: "
                 "its frames are new for every item"
             )
         h, w = self.image_size
-        path = self.cache.dir / f"frames_{'-'.join(self.cameras)}_{h}x{w}.hdf5"
-        if path.exists():
-            return path
+        paths = {cam: self.cache.dir / f"frames_{cam}_{h}x{w}.hdf5" for cam in self.cameras}
+        missing = [cam for cam, path in paths.items() if not path.exists()]
+        if not missing:
+            return paths
         import h5py
 
         self.cache.dir.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+        tmps = {cam: paths[cam].with_name(f".{paths[cam].name}.partial-{os.getpid()}") for cam in missing}
         env = self._scene_env()
-        bar = Progress("rendering the frame cache", progress)
+        bar = Progress(f"rendering the frame cache ({', '.join(missing)})", progress)
+        files = []
         try:
-            with h5py.File(tmp, "w") as f:
-                sets = {
-                    cam: f.create_dataset(
-                        f"frames/{cam}", (len(self.index), h, w, 3), np.uint8, chunks=(1, h, w, 3)
-                    )
-                    for cam in self.cameras
-                }
-                row = 0
-                for ep in self.episodes:
-                    for state in np.asarray(ep.states):
-                        env.set_render_state(state)
-                        for cam, ds in sets.items():
-                            ds[row] = env.scene.render(cam, h, w)
-                        row += 1
-                        bar.update(1)
-            os.replace(tmp, path)
+            sets = {}
+            for cam in missing:
+                files.append(h5py.File(tmps[cam], "w"))
+                shape = (len(self.index), h, w, 3)
+                sets[cam] = files[-1].create_dataset(f"frames/{cam}", shape, np.uint8, chunks=(1, h, w, 3))
+            row = 0
+            for ep in self.episodes:
+                for state in np.asarray(ep.states):
+                    env.set_render_state(state)
+                    for cam, ds in sets.items():
+                        ds[row] = env.scene.render(cam, h, w)
+                    row += 1
+                    bar.update(1)
+            for f in files:
+                f.close()
+            for cam in missing:  # each file whole, or not there
+                os.replace(tmps[cam], paths[cam])
         finally:
             bar.close()
-            if tmp.exists():
-                tmp.unlink()
-        return path
+            for f in files:
+                f.close()
+            for tmp in tmps.values():
+                if tmp.exists():
+                    tmp.unlink()
+        return paths
 
     @staticmethod
     def _check_obs_keys(episodes: EpisodeSet, keys: tuple[str, ...], where: str) -> None:
@@ -479,8 +488,8 @@ class AugmentedDemoDataset(Dataset):
 
     def _images(self, env: ControlledEnv, states: np.ndarray, camera: str, rows: np.ndarray) -> torch.Tensor:
         """(frames, 3, H, W) float32 in [0, 1] of `camera` at `states` (rows of the frame cache, if on)."""
-        if self.frames_path is not None:
-            frames = read_rows(open_readonly(str(self.frames_path))[f"frames/{camera}"], rows)
+        if self.frame_paths is not None:
+            frames = read_rows(open_readonly(str(self.frame_paths[camera]))[f"frames/{camera}"], rows)
         else:
             # Rendered into one reused buffer: the float copy below is the batch's only image allocation.
             frames = self._frame_buffer(len(states))

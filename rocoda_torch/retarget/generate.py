@@ -204,7 +204,8 @@ class Retargeter:
             env.step(action)
             step += 1
             signals = env.signals()
-            ever_success |= self._succeeded(signals)
+            if not cfg.require_final_success:  # success at any step (MimicGen's rule); else at the end
+                ever_success |= self._succeeded(signals)
             cause = self._check(checks, signals, step)
             if cause:
                 break
