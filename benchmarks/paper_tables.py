@@ -385,6 +385,25 @@ def trained_twin(records: list[dict], table_name: str, row: str, seed: int, cfg,
     return None
 
 
+def logged_training_seconds(run_dir: Path) -> float:
+    """Training seconds a run's log holds from earlier sessions: each session logs the seconds since it
+    started, so the log is a run of increasing values per session, and the sessions' last values add up
+    (steps after a session's last log line are not counted: at most `LOG_EVERY` of them)."""
+    path = run_dir / "train_log.jsonl"
+    if not path.is_file():
+        return 0.0
+    total, last = 0.0, 0.0
+    for line in path.read_text().splitlines():
+        try:
+            seconds = float(json.loads(line)["seconds"])
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short by a kill
+        if seconds < last:
+            total += last
+        last = seconds
+    return total + last
+
+
 def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
     cfg = row_config(table_name, row, seed, profile, args.cache_dir)
     key = digest({"profile": profile, "config": cfg.to_dict() | {"cache_dir": None}})
@@ -395,9 +414,10 @@ def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
     if twin is not None:
         run_dir, summary, train_min = Path(twin["run_dir"]), twin["summary"], twin["minutes"]["train"]
     else:
+        earlier = logged_training_seconds(run_dir)  # a resumed run's earlier sessions
         started = time.perf_counter()
         summary = train(cfg, run_dir, progress=not args.quiet, device=args.device)
-        train_min = (time.perf_counter() - started) / 60
+        train_min = (time.perf_counter() - started + earlier) / 60
     evals = {}
     eval_started = time.perf_counter()
     for variant in TABLES[table_name]["variants"]:
