@@ -252,6 +252,9 @@ PAPER = {
     },
     "transport": {
         "none": (39, 79),
+        "channel_permutation": (56, 92),
+        "colour_jitter": (45, 83),
+        "proprio_noise": (31, 84),
         "resize_crop": (71, 90),
         "counterfactual": (71, 94),
     },
@@ -509,7 +512,7 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             "train min",
             "eval min",
         ]
-        rows, bars = [], []
+        rows, success, reached = [], [], {}
         for row in spec["rows"]:
             rr = [r for r in recs if r["row"] == row]
             if not rr:
@@ -529,25 +532,9 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             cells.append(f"{np.mean([r['minutes']['train'] for r in rr]):.1f}")
             cells.append(f"{np.mean([r['minutes']['eval'] for r in rr]):.1f}")
             rows.append(cells)
-            first_signal = make_task(spec["task"]).subtasks[0].signal  # the task's first subtask
-            bars.append(
-                (row, 100 * float(np.mean([r["eval"]["in_distribution"]["success_rate"] for r in rr])))
-            )
-            if first_signal:
-                bars.append(
-                    (
-                        f"{row}: {first_signal}",
-                        100
-                        * float(
-                            np.mean(
-                                [
-                                    r["eval"]["in_distribution"]["signal_rates"].get(first_signal, 0)
-                                    for r in rr
-                                ]
-                            )
-                        ),
-                    )
-                )
+            rate = float(np.mean([r["eval"]["in_distribution"]["success_rate"] for r in rr]))
+            success.append((row, 100 * rate))
+            reached[row] = {sig: _signal_pct(rr, sig) for sig in signals}
         prof = recs[0]["profile"]
         backbone = "per-row" if "row_policy" in spec else prof["policy"].get("backbone", "grid")
         backbone += " backbone"
@@ -572,8 +559,22 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             + ". Success: task success at any step of the horizon; the last checkpoint.\n\n"
             + table(header, rows)
         )
-        charts[name] = bars
+        charts[name] = _chart_bars(success, reached)
     return "\n\n".join(parts), charts
+
+
+def _chart_bars(success: list[tuple[str, float]], reached: dict[str, dict[str, float]]) -> list:
+    """Each row's task success and, beside it, the subtask whose reach differs most between the rows
+    (the one that tells the rows apart where task success is rare or a first subtask is always reached)."""
+    signals = {sig for per_row in reached.values() for sig in per_row}
+    spread = {sig: np.ptp([per_row.get(sig, 0.0) for per_row in reached.values()]) for sig in sorted(signals)}
+    telling = max(spread, key=spread.get) if spread else None
+    bars = []
+    for row, pct in success:
+        bars.append((row, pct))
+        if telling is not None:
+            bars.append((f"{row}: {telling}", reached[row].get(telling, 0.0)))
+    return bars
 
 
 def scaling_curves(records: list[dict]) -> list[Path]:
@@ -710,10 +711,10 @@ def main() -> None:
         for name, bars in charts.items():
             bar_chart(
                 f"paper_{name}",
-                f"{name}: in-distribution success and first subtask (%)",
+                f"{name}: in-distribution success and the subtask that differs most between rows (%)",
                 [("", bars)],
                 "%",
-                note="bars: task success; ': <signal>' bars: the first subtask reached",
+                note="bars: task success; ': <signal>' bars: how often that subtask was reached",
             )
         scaling_curves(records)
     report("paper_tables", "The paper's tables at CPU scale", body or "No records yet.", results, args.quick)
