@@ -96,7 +96,10 @@ def test_a_build_killed_at_random_points_resumes_to_the_same_cache(source, refer
         folders = [p for p in cache.glob("*") if p.is_dir()]
         for folder in folders:  # never a finished-looking cache without its stages
             if (folder / "manifest.json").exists():
-                assert (folder / "stage_0.json").exists() and (folder / "stage_1.json").exists()
+                # The two-stage cache, or the shorter pipeline's one-stage cache it makes whole on the way.
+                stages = len(json.loads((folder / "manifest.json").read_text())["stages"])
+                assert stages in (1, 2)
+                assert all((folder / f"stage_{i}.json").exists() for i in range(stages)), folder
     assert killed_before_end >= 2
     out = subprocess.run(build_command(source, cache), capture_output=True, text=True, check=True)
     got = final_arrays(Path(json.loads(out.stdout)["dir"]))
