@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import h5py
 import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
 
 from rocoda_torch.datasets import AugmentedDemoDataset
+from rocoda_torch.datasets.frame_cache import chunk_episodes
 from rocoda_torch.io import DatasetError, write_robomimic
+from rocoda_torch.sim.boundary import make_env
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.transforms import CausalResample, ColorJitter, ProprioNoise, ResizeCrop, SE3Retarget
 
@@ -310,6 +313,33 @@ def test_frame_cache_serves_the_rendered_frames(demos, tmp_path):
             assert torch.equal(served[cam], expected[cam])
     with pytest.raises(ValueError, match="frame_cache cannot be combined with an online CausalResample"):
         AugmentedDemoDataset(demos, [CausalResample(mode="online")], frame_cache=True, **kwargs)
+
+
+def test_a_frame_cache_rendered_by_two_worker_processes_holds_every_state_in_order(demos, tmp_path):
+    kwargs = {"cameras": ["agentview", "robot0_eye_in_hand"], "image_size": SIZE, "progress": False}
+    parallel = AugmentedDemoDataset(
+        demos, [], frame_cache=True, num_build_workers=2, cache_dir=tmp_path / "two", **kwargs
+    )
+    assert not list((tmp_path / "two").rglob(".*partial*"))
+    env = make_env(demos)
+    states = np.concatenate([np.asarray(e.states) for e in demos])
+    for cam, path in parallel.frame_paths.items():
+        with h5py.File(path, "r") as f:
+            frames = f[f"frames/{cam}"][()]
+        assert frames.shape == (len(states), SIZE, SIZE, 3)
+        for row in np.linspace(0, len(states) - 1, 9).astype(int):  # episode boundaries of chunks included
+            env.set_render_state(states[row])
+            np.testing.assert_array_equal(frames[row], env.scene.render(cam, SIZE, SIZE))
+
+
+def test_frame_cache_chunks_cover_the_episodes_once_in_order():
+    lengths = [50, 3, 400, 7, 7, 2000, 1, 90]
+    for workers in (1, 2, 8):
+        chunks = chunk_episodes(lengths, workers, cap=300)
+        assert [a for a, _ in chunks] == [0] + [b for _, b in chunks[:-1]] and chunks[-1][1] == len(lengths)
+        for a, b in chunks:  # a chunk over the cap is one long episode
+            assert sum(lengths[a:b]) <= 300 or b - a == 1
+    assert len(chunk_episodes([100] * 40, 2)) == 8  # about four chunks a worker
 
 
 def test_item_frames_are_renders_of_item_states_and_do_not_share_the_render_buffer(built):

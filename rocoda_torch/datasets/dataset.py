@@ -36,6 +36,7 @@ from ..sim.env import ControlledEnv
 from ..sim.tasks import is_builtin
 from ..transforms.compose import Compose
 from .cache import EpisodeCache, cache_key
+from .frame_cache import build_frame_cache, frame_cache_paths
 from .layouts import make_layout
 from .windows import WindowIndex
 
@@ -152,7 +153,9 @@ class AugmentedDemoDataset(Dataset):
         self.stats = compute_stats(self.episodes, self.obs_keys)
         self._table()  # made here, so that forked workers share it
         # camera -> its frame cache file, when frame_cache is on
-        self.frame_paths = self._build_frame_cache(progress) if frame_cache else None
+        self.frame_paths = (
+            self._build_frame_cache(progress, num_build_workers, build_backend) if frame_cache else None
+        )
 
     # ---- construction --------------------------------------------------------------------------------
     def _build(
@@ -233,54 +236,35 @@ class AugmentedDemoDataset(Dataset):
         summary = {"transform": type(t).__name__, "episodes": len(out), "report": _report_dict(report)}
         return cache.save_stage(i, out, summary), summary
 
-    def _build_frame_cache(self, progress: bool) -> dict[str, Path]:
-        """Render every frame of every episode once, into one HDF5 file per camera and image size next to
-        the episode cache, for users who prefer disk to CPU; the cameras whose file exists (made by a
-        Dataset over the same episodes with other cameras, say) are not rendered again. Frames of online
-        counterfactuals differ for every item, so the two do not combine."""
+    def _build_frame_cache(
+        self, progress: bool, num_workers: int, backend: Backend | None
+    ) -> dict[str, Path]:
+        """Every frame rendered once into files beside the episode cache (see `frame_cache.py`), by the
+        build's workers, for users who prefer disk to CPU. Frames of online counterfactuals differ for
+        every item, so the two do not combine."""
         if self.transforms.of_stage("online"):
             raise ValueError(
                 "frame_cache cannot be combined with an online CausalResample: "
                 "its frames are new for every item"
             )
-        h, w = self.image_size
-        paths = {cam: self.cache.dir / f"frames_{cam}_{h}x{w}.hdf5" for cam in self.cameras}
+        paths = frame_cache_paths(self.cache.dir, self.cameras, self.image_size)
         missing = [cam for cam, path in paths.items() if not path.exists()]
         if not missing:
             return paths
-        import h5py
-
-        self.cache.dir.mkdir(parents=True, exist_ok=True)
-        tmps = {cam: paths[cam].with_name(f".{paths[cam].name}.partial-{os.getpid()}") for cam in missing}
-        env = self._scene_env()
         bar = Progress(f"rendering the frame cache ({', '.join(missing)})", progress)
-        files = []
         try:
-            sets = {}
-            for cam in missing:
-                files.append(h5py.File(tmps[cam], "w"))
-                shape = (len(self.index), h, w, 3)
-                sets[cam] = files[-1].create_dataset(f"frames/{cam}", shape, np.uint8, chunks=(1, h, w, 3))
-            row = 0
-            for ep in self.episodes:
-                for state in np.asarray(ep.states):
-                    env.set_render_state(state)
-                    for cam, ds in sets.items():
-                        ds[row] = env.scene.render(cam, h, w)
-                    row += 1
-                    bar.update(1)
-            for f in files:
-                f.close()
-            for cam in missing:  # each file whole, or not there
-                os.replace(tmps[cam], paths[cam])
+            return build_frame_cache(
+                self._scene_source,
+                self.cache.dir,
+                self.cameras,
+                self.image_size,
+                sim=self.sim,
+                num_workers=num_workers,
+                backend=backend,
+                progress=bar.update,
+            )
         finally:
             bar.close()
-            for f in files:
-                f.close()
-            for tmp in tmps.values():
-                if tmp.exists():
-                    tmp.unlink()
-        return paths
 
     @staticmethod
     def _check_obs_keys(episodes: EpisodeSet, keys: tuple[str, ...], where: str) -> None:
