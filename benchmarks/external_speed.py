@@ -10,15 +10,18 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
+import tempfile
 import time
 from collections import Counter
 from pathlib import Path
 
+import mujoco
 import numpy as np
 from _plot import bar_chart
 from _report import pin_to_one_core, report, table
 from se3_speed import timed_trials
 
+from rocoda_torch.datasets.frame_cache import build_frame_cache
 from rocoda_torch.io import read_robomimic
 from rocoda_torch.sim.boundary import make_env
 from rocoda_torch.transforms import CausalResample, SE3Retarget
@@ -29,9 +32,9 @@ ALPHA_STATES_PER_S = 8.3  # the paper authors' rocoda 0.1.1 on this kind of file
 MIMICGEN_TRIALS_PER_S = 1 / 2.4  # NVIDIA MimicGen, robosuite 1.4.1 Stack, no cameras, 93 % success
 
 
-def counterfactual_rate(episodes, per_episode: int) -> dict[str, float]:
-    """Counterfactual states validated per second (the episode stage alone), rendered per second (both
-    cameras), and both together; with the acceptance share of the draws."""
+def counterfactual_rate(episodes, per_episode: int) -> tuple[object, dict[str, float]]:
+    """The counterfactual episodes, and: states validated per second (the episode stage alone), rendered
+    per second (both cameras), and both together; with the acceptance share of the draws."""
     start = time.perf_counter()
     transform = CausalResample(num_per_episode=per_episode)
     out, stats = transform.generate(episodes)
@@ -46,13 +49,41 @@ def counterfactual_rate(episodes, per_episode: int) -> dict[str, float]:
             states += 1
     rendered = time.perf_counter()
     draws = sum(stats.draws.values())
-    return {
+    return out, {
         "states": states,
         "validated_per_s": states / (validated - start),
         "rendered_per_s": states / (rendered - validated),
         "both_per_s": states / (rendered - start),
         "accepted": sum(stats.accepted.values()) / max(draws, 1),
     }
+
+
+def on_all_cores(cores: set[int], fn, *args):
+    """fn(*args) with this process (and the workers it spawns) free to use every core of `cores`."""
+    pinned = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    if pinned is not None:
+        os.sched_setaffinity(0, cores)
+    try:
+        return fn(*args)
+    finally:
+        if pinned is not None:
+            os.sched_setaffinity(0, pinned)
+
+
+def parallel_render_rate(counterfactuals, workers: int) -> float:
+    """States/s of the Dataset's frame cache (both 84x84 cameras) rendered by `workers` processes, their
+    start (spawn, imports, the scene) included."""
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        build_frame_cache(counterfactuals, Path(folder), CAMERAS, (84, 84), num_workers=workers)
+        return counterfactuals.total_samples / (time.perf_counter() - start)
+
+
+def parallel_trial_rate(episodes, attempts: int, workers: int) -> tuple[float, int]:
+    """SE3 trials/s of `SE3Retarget.generate` on `workers` processes, their start included; successes."""
+    start = time.perf_counter()
+    _, report = SE3Retarget(attempts, mode="attempts").generate(episodes, num_workers=workers)
+    return attempts / (time.perf_counter() - start), report.successes
 
 
 def rerender(episodes, env) -> tuple[float, float]:
@@ -100,13 +131,14 @@ def render_breakdown(episodes, env, frames: int) -> list[list[str]]:
         variants.append(("floor reflection off", lambda on: m.mat_reflectance.__setitem__(floor, on)))
     samples = int(m.vis.quality.offsamples)
     variants.append(("no multisampling", lambda on: setattr(m.vis.quality, "offsamples", on)))
-    group = int(scene.visual.geomgroup[1])
-    variants.append(
-        ("visual meshes hidden (geom group 1)", lambda on: scene.visual.geomgroup.__setitem__(1, on))
-    )
+    # A geom of alpha 0 is left out of the scene: the meshes go, every other geom is still drawn.
+    meshes = np.flatnonzero(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH)
+    alpha = m.geom_rgba[meshes, 3].copy()
+    hide = "mesh geoms hidden (every other geom drawn)"
+    variants.append((hide, lambda on: m.geom_rgba.__setitem__((meshes, 3), alpha if on else 0.0)))
     saved = {"floor reflection off": float(m.mat_reflectance[floor]) if floor is not None else 0.0}
     saved["no multisampling"] = samples
-    saved["visual meshes hidden (geom group 1)"] = group
+    saved[hide] = 1
     for label, setter in variants:
         setter(0)
         rate, frames_ = run()
@@ -120,6 +152,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="a run of under a minute")
     args = parser.parse_args()
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
+    workers = len(cores)
     pinned = pin_to_one_core()
     robots = ["panda"] if args.quick else ["panda", "ur5e"]
     attempts = 10 if args.quick else 50
@@ -133,7 +167,7 @@ def main() -> None:
         diff, diff_off_floor = rerender(episodes, env)
         if robot == "panda":
             breakdown = render_breakdown(episodes, env, 10 if args.quick else 40)
-        cf = counterfactual_rate(episodes, per_episode)
+        counterfactuals, cf = counterfactual_rate(episodes, per_episode)
         faces = int(env.model.nmeshface)
         r = SE3Retarget(attempts, mode="attempts").retargeter(episodes.without_frames())
         trials, elapsed, bare, drift = timed_trials(r, attempts)
@@ -144,6 +178,9 @@ def main() -> None:
         any_step = SE3Retarget(attempts, mode="attempts", require_final_success=False)
         r_any = any_step.retargeter(episodes.without_frames())
         wins_any = sum(r_any.attempt(0, i).success for i in range(attempts))
+        render_all = on_all_cores(cores, parallel_render_rate, counterfactuals, workers)
+        se3_all, wins_all = on_all_cores(cores, parallel_trial_rate, episodes, attempts, workers)
+        assert wins_all == wins, "the trials' outcomes must not depend on the number of processes"
         rows.append(
             [
                 f"Stack, {robot} ({len(episodes)} demos)",
@@ -151,7 +188,9 @@ def main() -> None:
                 f"{cf['validated_per_s']:.0f} ({cf['states']} states, {100 * cf['accepted']:.0f}% of draws "
                 f"accepted)",
                 f"{cf['rendered_per_s']:.1f} ({faces // 1000}k mesh faces)",
+                f"{render_all:.1f}",
                 f"{attempts / elapsed:.2f}",
+                f"{se3_all:.2f}",
                 f"{wins}/{attempts} ({100 * wins / attempts:.0f}%); at any step {wins_any}/{attempts}",
                 f"{elapsed / bare:.2f}",
                 f"{diff:.2f} ({diff_off_floor:.2f} off the floor)",
@@ -164,6 +203,8 @@ def main() -> None:
             results.update(
                 cf_rendered_states_per_s=cf["both_per_s"],
                 se3_trials_per_s=attempts / elapsed,
+                cf_rendered_states_per_s_all_cores=render_all,
+                se3_trials_per_s_all_cores=se3_all,
                 se3_success_rate=wins / attempts,
                 se3_success_rate_any_step=wins_any / attempts,
                 se3_physics_ratio_vs_bare=elapsed / bare,
@@ -172,7 +213,11 @@ def main() -> None:
     body = (
         "Files recorded by robosuite 1.5.2 (mujoco 3.3.7) with scripts/record_robosuite_fixture.py "
         "(tests/fixtures/robosuite), read and simulated here from each demo's own model_file with mujoco "
-        f"{__import__('mujoco').__version__}; one process, {pinned}.\n\n"
+        f"{__import__('mujoco').__version__}; one process, {pinned}, but for the columns of {workers} "
+        f"processes: the counterfactual states' frames rendered into a Dataset frame cache by {workers} "
+        f"worker processes (`num_build_workers={workers}`), and `SE3Retarget.generate(num_workers="
+        f"{workers})`, each timed from its workers' start (spawn, imports, scene) to the last result, with "
+        "the same trial outcomes as one process (checked).\n\n"
         f"- counterfactual states / s: CausalResample in episode mode, {per_episode} counterfactuals per "
         "demo, every state validated in MuJoCo (contacts, fixture penetration, settling) and rendered for "
         "both 84x84 cameras, from start to end (building the scene, phases and graphs included); the two "
@@ -196,7 +241,9 @@ def main() -> None:
                 "counterfactual states / s",
                 "validated / s",
                 "rendered / s",
+                f"rendered / s, {workers} processes",
                 "SE3 trials / s",
+                f"SE3 trials / s, {workers} processes",
                 "SE3 successes",
                 "ours / bare physics",
                 "re-render diff",
@@ -210,8 +257,8 @@ def main() -> None:
         "cameras, at its 93 % success); physics ratio <= 2; re-render diff <= 1.\n\n"
         "Where the rendering time goes (Panda file, both 84x84 cameras, states/s, one core): each row leaves "
         "one part of robosuite's visual setup out; the last column is the mean difference from the frames "
-        "as recorded (grey levels). Everything but the robot's and the pedestal's visual meshes renders at "
-        "the target rate; the meshes' faces are the cost, and the 1 % floor reflection draws them twice.\n\n"
+        "as recorded (grey levels). The robot's and the pedestal's visual meshes (the faces counted above) "
+        "are most of the cost, and the 1 % floor reflection draws them twice.\n\n"
         + table(["render", "states / s", "mean diff"], breakdown)
     )
     bar_chart(
