@@ -17,6 +17,7 @@ else:
 
 from rocoda_torch.backends import LocalPool, RayBackend, Serial
 from rocoda_torch.cli import main
+from rocoda_torch.datasets import AugmentedDemoDataset
 from rocoda_torch.io.robomimic import write_robomimic
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.transforms import CausalResample, SE3Retarget
@@ -140,3 +141,15 @@ def test_rocoda_augment_with_ray_writes_the_same_demos_as_without(local_ray, dem
         for d in a["data"]:
             assert np.array_equal(a[f"data/{d}/states"][()], b[f"data/{d}/states"][()])
             assert np.array_equal(a[f"data/{d}/actions"][()], b[f"data/{d}/actions"][()])
+
+
+def test_a_frame_cache_rendered_on_ray_equals_one_rendered_here(local_ray, demos, tmp_path):
+    kwargs = {"cameras": ["agentview"], "image_size": 32, "frame_cache": True, "progress": False}
+    here = AugmentedDemoDataset(demos, [], cache_dir=tmp_path / "here", **kwargs)
+    shards = tmp_path / "shards"
+    backend = RayBackend(shard_size=1, shard_dir=shards)
+    on_ray = AugmentedDemoDataset(demos, [], cache_dir=tmp_path / "ray", build_backend=backend, **kwargs)
+    assert backend.stats["shards_run"] == len(demos)  # one episode a chunk here: every one went to Ray
+    with h5py.File(here.frame_paths["agentview"]) as a, h5py.File(on_ray.frame_paths["agentview"]) as b:
+        assert np.array_equal(a["frames/agentview"][()], b["frames/agentview"][()])
+    assert not shards.exists() or not any(shards.iterdir())  # the shards' copy of the frames is gone

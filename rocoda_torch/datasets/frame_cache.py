@@ -5,7 +5,8 @@ state in episode order).
 Rendering is most of the cost of an image Dataset on the CPU, and it parallelises: the episodes are cut
 into chunks that the build's backend (the Dataset's `num_build_workers` processes, or its
 `build_backend`) renders, each worker with its own scene; the chunks' frames are written as they arrive, in
-order, and dropped, so memory holds a few chunks whatever the size of the cache. The frames are the same
+order, and dropped, so memory holds a few chunks whatever the size of the cache (on Ray, the shards
+it keeps to resume an interrupted build are deleted once the files are whole). The frames are the same
 whichever process rendered them (a state's render depends on the state alone). Each file is written under
 a temporary name and renamed when whole: a killed build leaves no file that looks complete.
 """
@@ -13,6 +14,7 @@ a temporary name and renamed when whole: a killed build leaves no file that look
 from __future__ import annotations
 
 import os
+import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -143,6 +145,11 @@ def build_frame_cache(
             f.close()
         for cam in missing:  # each file whole, or not there
             os.replace(tmps[cam], paths[cam])
+        # Ray keeps each finished shard on disk so that an interrupted run resumes; once the files are
+        # whole those shards are a second copy of every frame.
+        shards = getattr(runner, "stats", {}).get("shard_dir")
+        if shards:
+            shutil.rmtree(shards, ignore_errors=True)
     finally:
         for f in files:
             f.close()
