@@ -6,27 +6,30 @@ demos (they replace the sources, as MimicGen's do) -> CausalResample, K counterf
 (kept beside them; a draw that resampled nothing is dropped) -> DST, a robomimic file that robomimic,
 robosuite and MimicGen read back: per-demo `model_file`, `states` in the source's flat layout, actions
 in the source's convention, `datagen_info`, the source's env_args and each demo's provenance. With
-`--render`, every demo's frames are rendered for those cameras (upright, robomimic's convention);
-without it the file holds no frames (a Dataset renders them). Low-dimensional observation keys are the
-ones every demo has: the source's keys that the simulator can recompute at new states.
+`--render`, every demo's frames are rendered for those cameras (upright, robomimic's convention) by the
+stages' workers; without it the file holds no frames (a Dataset renders them). Low-dimensional
+observation keys are the ones every demo has: the source's keys that the simulator can recompute at new
+states.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .backends import Backend
-from .episodes import Episode, EpisodeSet
+from .backends import Backend, run_key
+from .episodes import Episode, EpisodeSet, fingerprint
 from .errors import UsageError
 from .io.robomimic import read_robomimic, write_robomimic
 from .progress import Progress
 from .sim.boundary import SimOptions, make_env
+from .sim.frames import render_frames
 
 
 def augment(
@@ -90,7 +93,7 @@ def augment(
         }
     current = _common_obs(current)
     if render:
-        current = _render(current, list(render), size, sim, progress)
+        current = _render(current, list(render), size, sim, progress, workers, backend)
     current = _renamed(current, episodes)
     write_robomimic(current, out)
     summary.update(out=os.fspath(out), demos=len(current), samples=current.total_samples)
@@ -128,22 +131,46 @@ def _check_cameras(env, cameras: list[str]) -> None:
 
 
 def _render(
-    episodes: EpisodeSet, cameras: list[str], size: int, sim: SimOptions | None, progress: bool
+    episodes: EpisodeSet,
+    cameras: list[str],
+    size: int,
+    sim: SimOptions | None,
+    progress: bool,
+    workers: int,
+    backend: Backend | None,
 ) -> EpisodeSet:
-    env = make_env(episodes, options=sim)
-    _check_cameras(env, cameras)
+    """Every demo with its frames for `cameras`, rendered by the stages' workers (`sim/frames.py`)."""
+    _check_cameras(make_env(episodes, options=sim), cameras)
     bar = Progress("rendering", progress)
-    out = []
-    for e in episodes:
-        states = np.asarray(e.states)
-        frames = {c: np.empty((len(states), size, size, 3), np.uint8) for c in cameras}
-        for t, state in enumerate(states):
-            env.set_render_state(state)
-            for c in cameras:
-                env.scene.render(c, size, size, out=frames[c][t])
-        bar.update(1)
-        out.append(dataclasses.replace(e, obs={**e.obs, **{f"{c}_image": f for c, f in frames.items()}}))
-    bar.close()
+    frames: dict[int, dict[str, np.ndarray]] = {}
+
+    def keep(chunk) -> None:
+        start = 0
+        for i in range(chunk.first, chunk.end):  # a chunk holds consecutive demos: cut it back into them
+            n = len(episodes[i])
+            frames[i] = {c: f[start : start + n] for c, f in chunk.frames.items()}
+            start += n
+            bar.update(1)
+
+    try:
+        stats = render_frames(
+            episodes,
+            cameras,
+            (size, size),
+            keep,
+            key=run_key("augment_render", fingerprint(episodes), cameras, size),
+            sim=sim,
+            num_workers=workers,
+            backend=backend,
+        )
+    finally:
+        bar.close()
+    if stats.get("shard_dir"):  # Ray's copy of every frame, kept for resuming: the frames are here now
+        shutil.rmtree(stats["shard_dir"], ignore_errors=True)
+    out = [
+        dataclasses.replace(e, obs={**e.obs, **{f"{c}_image": f for c, f in frames[i].items()}})
+        for i, e in enumerate(episodes)
+    ]
     meta = dataclasses.replace(episodes.meta, cameras=tuple(cameras))
     return EpisodeSet(out, meta, path=episodes.path)
 

@@ -9,9 +9,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from rocoda_torch.datasets import AugmentedDemoDataset
-from rocoda_torch.datasets.frame_cache import chunk_episodes
 from rocoda_torch.io import DatasetError, write_robomimic
 from rocoda_torch.sim.boundary import make_env
+from rocoda_torch.sim.frames import chunk_episodes
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.transforms import CausalResample, ColorJitter, ProprioNoise, ResizeCrop, SE3Retarget
 

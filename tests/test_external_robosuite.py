@@ -428,3 +428,23 @@ def test_waiting_for_the_torque_driven_hand_keeps_more_trials(recorded):
     assert kept["torque_arms"] > kept["never"], kept
     with pytest.raises(ValueError, match="wait_for_hand"):
         SE3Retarget(1, wait_for_hand="sometimes")
+
+
+def test_augment_renders_on_two_workers_the_frames_robosuite_recorded(tmp_path, capsys):
+    out = tmp_path / "rendered.hdf5"
+    cam = "robot0_eye_in_hand"  # it does not see the floor, whose texture MuJoCo 4 lays out anew
+    args = ["augment", str(FILES["panda"]), "--out", str(out), "--causal", "1", "--render", cam]
+    assert main([*args, "--workers", "2", "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    source = read_robomimic(FILES["panda"])
+    back = read_robomimic(out)
+    assert len(back) == len(source) + summary["causal"]["counterfactuals"]
+    # The sources come first, in order: each frame rendered by a worker is robosuite's own (its raw frames
+    # are upside down), and every demo has one frame a state.
+    for mine, theirs in zip(list(back)[: len(source)], source, strict=True):
+        frames = np.asarray(mine.obs[f"{cam}_image"], dtype=np.float64)
+        assert frames.shape == (len(theirs), 84, 84, 3)
+        recorded = np.asarray(theirs.obs[f"{cam}_image"], dtype=np.float64)[:, ::-1]
+        assert np.abs(frames - recorded).mean() < 0.05
+    for e in back:
+        assert np.asarray(e.obs[f"{cam}_image"]).shape[0] == len(e)
