@@ -179,6 +179,21 @@ def test_causal_resample_on_a_recorded_file_passes_a_plain_physics_check(recorde
     assert changed >= len(out) // 2
 
 
+def test_a_trial_on_a_recorded_file_is_the_same_whatever_ran_before_it_in_the_process():
+    # Trial t draws from (seed, t) alone, so the demos do not depend on how trials are spread over workers:
+    # a fresh process (a worker's first trial) and one that ran other trials first make the same demo.
+    episodes = read_robomimic(FILES["panda"]).without_frames()
+    used = SE3Retarget(4, mode="attempts").retargeter(episodes)
+    for i in range(3):
+        used.attempt(0, i)
+    after_others = used.attempt(0, 3)
+    first = SE3Retarget(4, mode="attempts").retargeter(episodes).attempt(0, 3)
+    assert after_others.cause == first.cause and after_others.steps == first.steps
+    if first.episode is not None:
+        assert np.array_equal(np.asarray(after_others.episode.states), np.asarray(first.episode.states))
+        assert np.array_equal(np.asarray(after_others.episode.actions), np.asarray(first.episode.actions))
+
+
 def test_se3_retarget_on_a_recorded_file_makes_demos_that_stack(recorded):
     _, episodes = recorded
     out, report = SE3Retarget(3, max_attempts=12).generate(episodes)

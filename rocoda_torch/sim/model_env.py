@@ -122,6 +122,9 @@ class ModelFileEnv(ControlledEnv):
         self._initial = [np.asarray(ep.states)[0] for ep in self.sources]
         self._ranges = self._placement_ranges()
         self.set_state(self._initial[0])
+        # What a reset starts from besides the state: the controls and activations as they are now, so
+        # that a new scene never inherits the previous episode's (a closed gripper settling the objects).
+        self._fresh = (self.scene.data.ctrl.copy(), self.scene.data.act.copy())
 
     # ---- what the scene is ---------------------------------------------------------------------------
     @staticmethod
@@ -225,7 +228,11 @@ class ModelFileEnv(ControlledEnv):
 
     # ---- episode control -----------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator) -> np.ndarray:
+        """A new initial scene drawn from `rng` alone: the same whatever episodes ran before in this
+        process (SE3Retarget's trials give the same demos on any number of workers)."""
         m, d = self.model, self.scene.data
+        mujoco.mj_resetData(m, d)
+        d.ctrl[:], d.act[:] = self._fresh
         state = self._initial[int(rng.integers(len(self._initial)))].copy()
         self.scene.set_state(state)
         drawn = self._draw_placements(rng)
