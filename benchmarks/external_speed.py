@@ -79,11 +79,12 @@ def parallel_render_rate(counterfactuals, workers: int) -> float:
         return counterfactuals.total_samples / (time.perf_counter() - start)
 
 
-def parallel_trial_rate(episodes, attempts: int, workers: int) -> tuple[float, int]:
-    """SE3 trials/s of `SE3Retarget.generate` on `workers` processes, their start included; successes."""
+def parallel_trial_rate(episodes, attempts: int, workers: int) -> tuple[float, list]:
+    """SE3 trials/s of `SE3Retarget.generate` on `workers` processes, their start included, and its demos
+    (the successes in trial order)."""
     start = time.perf_counter()
-    _, report = SE3Retarget(attempts, mode="attempts").generate(episodes, num_workers=workers)
-    return attempts / (time.perf_counter() - start), report.successes
+    demos, _ = SE3Retarget(attempts, mode="attempts").generate(episodes, num_workers=workers)
+    return attempts / (time.perf_counter() - start), list(demos)
 
 
 def rerender(episodes, env) -> tuple[float, float]:
@@ -179,8 +180,14 @@ def main() -> None:
         r_any = any_step.retargeter(episodes.without_frames())
         wins_any = sum(r_any.attempt(0, i).success for i in range(attempts))
         render_all = on_all_cores(cores, parallel_render_rate, counterfactuals, workers)
-        se3_all, wins_all = on_all_cores(cores, parallel_trial_rate, episodes, attempts, workers)
-        assert wins_all == wins, "the trials' outcomes must not depend on the number of processes"
+        # More trials on the pool than in this process: each worker's start (spawn, imports, the scene and
+        # its inferred signals, some seconds) is paid once, as in a real generation run.
+        se3_all, demos_all = on_all_cores(cores, parallel_trial_rate, episodes, 4 * attempts, workers)
+        mine = [t.episode for t in trials if t.success]
+        assert len(demos_all) >= len(mine) and all(
+            np.array_equal(np.asarray(a.states), np.asarray(b.states))
+            for a, b in zip(mine, demos_all[: len(mine)], strict=True)
+        ), "the trials' demos must not depend on the number of processes"
         rows.append(
             [
                 f"Stack, {robot} ({len(episodes)} demos)",
@@ -215,9 +222,10 @@ def main() -> None:
         "(tests/fixtures/robosuite), read and simulated here from each demo's own model_file with mujoco "
         f"{__import__('mujoco').__version__}; one process, {pinned}, but for the columns of {workers} "
         f"processes: the counterfactual states' frames rendered into a Dataset frame cache by {workers} "
-        f"worker processes (`num_build_workers={workers}`), and `SE3Retarget.generate(num_workers="
-        f"{workers})`, each timed from its workers' start (spawn, imports, scene) to the last result, with "
-        "the same trial outcomes as one process (checked).\n\n"
+        f"worker processes (`num_build_workers={workers}`), and {4 * attempts} trials of "
+        f"`SE3Retarget.generate(num_workers={workers})`, each timed from its workers' start (spawn, "
+        "imports, scene) to the last result; the pool's demos are those of the trials run in this process "
+        "(checked, array for array).\n\n"
         f"- counterfactual states / s: CausalResample in episode mode, {per_episode} counterfactuals per "
         "demo, every state validated in MuJoCo (contacts, fixture penetration, settling) and rendered for "
         "both 84x84 cameras, from start to end (building the scene, phases and graphs included); the two "
