@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from rocoda_torch.causal.phases import debounce, gripper_phases, segment
 from rocoda_torch.causal.validate import CounterfactualValidator
+from rocoda_torch.episodes import EpisodeSet
 from rocoda_torch.sim.boundary import make_env
 from rocoda_torch.sim.record import collect_expert_demos
 from rocoda_torch.sim.task_env import TaskEnv
@@ -113,6 +116,63 @@ def test_transport_joint_graph_of_two_arms():
     A = g.joint((1, 2))
     assert np.array_equal(A, A.T)
     assert np.all(A >= g.adjacency["robot0"][1]) and np.all(A >= g.adjacency["robot1"][2])
+
+
+def _with_a_bumped_pair(stack, name: str, phase: int = 2):
+    """The demos with one of them changed: in the middle of `phase` (reaching for blue) the finished pair
+    (green on red) is moved against the gripper's finger for a few steps, as if the arm brushed it."""
+    env = make_env(stack)
+    scene = env.scene
+    table = segment(stack)
+    episodes = []
+    for ep in stack:
+        if ep.name != name:
+            episodes.append(ep)
+            continue
+        states = ep.states.copy()
+        s, e = table.phases[name]["robot0"].span(phase)
+        finger = scene.body_geoms(scene.arm_specs["robot0"].finger_bodies[0])[0]
+        green = 1 + scene.object_qpos_slice("cube_green").start
+        red = 1 + scene.object_qpos_slice("cube_red").start
+        for t in range((s + e) // 2, (s + e) // 2 + 4):
+            scene.set_state(states[t])
+            shift = scene.data.geom_xpos[finger] - states[t, green : green + 3]
+            for col in (green, red):
+                states[t, col : col + 3] += shift
+        episodes.append(dataclasses.replace(ep, states=states))
+    return EpisodeSet(episodes, stack.meta)
+
+
+def test_one_demo_touching_a_partition_keeps_it_only_in_that_demo(stack):
+    """Graphs are each demo's own: the one demo whose arm touched the pair keeps its pair (and gives it to
+    no other), while every other demo's pair is still resampled in that phase."""
+    bumped = stack.names[3]
+    demos = _with_a_bumped_pair(stack, bumped)
+    cr = CausalResample(num_per_episode=2).prepare(demos)
+    g, pair = cr.graphs, P({"cube_red", "cube_green"})
+    assert g.resampleable([(2,)]) == []  # the union over the demos: dependent somewhere
+    assert g.resampleable([(2,)], bumped) == []
+    assert all(g.resampleable([(2,)], n) == [pair] for n in demos.names if n != bumped)
+    assert "cube_green (1 of 8 demos)" in g.describe()
+    out, _ = cr.generate(demos, seed=3)
+    table = cr.phase_table
+    scene = make_env(demos).scene
+    pair_cols = np.concatenate([1 + np.arange(7) + scene.object_qpos_slice(o).start for o in sorted(pair)])
+    given = 0
+    for ep in out:
+        src = demos[ep.provenance.source_demo]
+        s, e = table.phases[src.name]["robot0"].span(2)
+        in_phase = [
+            a for a in ep.provenance.params["assignments"] if set(a["partition"]) == pair and a["start"] < e
+        ]
+        in_phase = [a for a in in_phase if a["end"] > s]
+        if src.name == bumped:
+            assert in_phase == []
+            assert np.array_equal(ep.states[s:e][:, pair_cols], src.states[s:e][:, pair_cols])
+        else:
+            given += len(in_phase)
+            assert all(a["donor"] != bumped for a in in_phase)
+    assert given >= len(demos) - 1  # the other demos' pairs were resampled in that phase
 
 
 def test_declared_spec_round_trips_and_bad_specs_fail_at_construction(stack, stack_cr):

@@ -3,12 +3,17 @@ fixtures have no state to resample), declared by the user or inferred from the s
 
 For several arms the joint graph at a step is `A = (A1 or A2) or (A1 or A2)^T` over the phases each arm
 is in; its connected components are the partitions, and a partition that holds an arm is never resampled.
+
+Inferred graphs are kept per demo as well as unioned: what one demo's arm touched (a tower bumped while
+reaching past it) makes that demo's partition dependent, not every demo's. Unioned alone, the graphs grew
+denser with every demo added (of 1,000 stack_three demos, one that brushed the finished pair took the pair's
+resampling from all 1,000), so more data gave fewer counterfactuals.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,6 +33,9 @@ class CausalGraphs:
     arms: tuple[str, ...]
     adjacency: dict[str, np.ndarray]  # arm -> (n_phases, E, E) bool; [k, i, j]: j depends on i in phase k
     origin: str = "declared"
+    # Inferred graphs: each demo's own (arm -> adjacency, as above); `adjacency` is then their union. A demo
+    # not listed (or declared graphs) uses `adjacency`.
+    per_episode: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         E = len(self.entities)
@@ -40,33 +48,64 @@ class CausalGraphs:
     def phase_counts(self) -> dict[str, int]:
         return {arm: int(self.adjacency[arm].shape[0]) for arm in self.arms}
 
-    def joint(self, phases: Sequence[int]) -> np.ndarray:
-        """The symmetric joint graph when arm i is in phase `phases[i]`."""
+    def _of(self, episode: str | None) -> dict[str, np.ndarray]:
+        return self.per_episode.get(episode, self.adjacency) if episode is not None else self.adjacency
+
+    def joint(self, phases: Sequence[int], episode: str | None = None) -> np.ndarray:
+        """The symmetric joint graph when arm i is in phase `phases[i]` (in one demo, if named)."""
+        adjacency = self._of(episode)
         A = np.zeros((len(self.entities),) * 2, dtype=bool)
         for arm, k in zip(self.arms, phases, strict=True):
-            A |= self.adjacency[arm][k]
+            A |= adjacency[arm][k]
         return A | A.T
 
-    def partitions(self, phases: Sequence[int]) -> list[Partition]:
-        return components(self.joint(phases), self.entities)
+    def partitions(self, phases: Sequence[int], episode: str | None = None) -> list[Partition]:
+        return components(self.joint(phases, episode), self.entities)
 
-    def resampleable(self, phase_tuples: Iterable[Sequence[int]]) -> list[Partition]:
+    def resampleable(
+        self, phase_tuples: Iterable[Sequence[int]], episode: str | None = None
+    ) -> list[Partition]:
         """Partitions without an arm that are independent in every one of the given phase combinations
-        (the components of the union of their joint graphs), e.g. for a window crossing a boundary."""
+        (the components of the union of their joint graphs), e.g. for a window crossing a boundary; in one
+        demo if named (its own graphs where inferred), else in the union over the demos."""
         A = np.zeros((len(self.entities),) * 2, dtype=bool)
         for phases in phase_tuples:
-            A |= self.joint(phases)
+            A |= self.joint(phases, episode)
         arms = set(self.arms)
         return [p for p in components(A, self.entities) if not (p & arms)]
+
+    def free_in(self, partition: Partition, phase_tuples: Iterable[Sequence[int]], episode: str) -> bool:
+        """Whether `partition` is independent of every arm in `episode` over the phase combinations: made
+        of whole resampleable partitions of that demo (a donor's objects that its own arm moved, or that
+        rest on something outside the partition, are not taken from it)."""
+        parts = [p for p in self.resampleable(phase_tuples, episode) if p & partition]
+        return bool(parts) and all(p <= partition for p in parts) and frozenset().union(*parts) == partition
 
     def describe(self) -> str:
         """One line per arm and phase with its dependent groups, for a user to inspect and override."""
         lines = [f"causal graphs ({self.origin}) over {', '.join(self.entities)}"]
+        n = len(self.per_episode)
         for arm in self.arms:
             for k in range(self.phase_counts[arm]):
-                groups = [sorted(p) for p in self.arm_groups(arm, k)]
-                lines.append(f"  {arm} phase {k}: " + "  ".join("{" + ", ".join(g) + "}" for g in groups))
+                groups = []
+                for p in self.arm_groups(arm, k):
+                    names = []
+                    for e in sorted(p):
+                        # Where a member joins the arm's group in only some demos, say in how many.
+                        share = self._share_in_arm_group(arm, k, e) if n and arm in p and e != arm else n
+                        names.append(e if share == n else f"{e} ({share} of {n} demos)")
+                    groups.append("{" + ", ".join(names) + "}")
+                lines.append(f"  {arm} phase {k}: " + "  ".join(groups))
         return "\n".join(lines)
+
+    def _share_in_arm_group(self, arm: str, k: int, entity: str) -> int:
+        """In how many demos `entity` is in the arm's group in phase k."""
+        i, j = self.entities.index(arm), self.entities.index(entity)
+        count = 0
+        for adjacency in self.per_episode.values():
+            A = adjacency[arm][k]
+            count += any(j in c and i in c for c in _index_components(A | A.T))
+        return count
 
     def arm_groups(self, arm: str, k: int) -> list[Partition]:
         """Groups of dependent entities of one arm in one phase (the arm's own group always listed)."""
@@ -179,6 +218,10 @@ def components(A: np.ndarray, names: Sequence[str]) -> list[Partition]:
     return out
 
 
+def _index_components(A: np.ndarray) -> list[set[int]]:
+    return [set(c) for c in components(A, list(range(len(A))))]
+
+
 def stateful_entities(meta: EpisodeMeta) -> tuple[str, ...]:
     arms = [e.name for e in meta.entities if e.kind == "arm"]
     objects = [e.name for e in meta.entities if e.kind == "object"]
@@ -192,7 +235,7 @@ def infer_graphs(
     *,
     contact_tol: float = 0.0,
 ) -> CausalGraphs:
-    """Graphs from the source demos' contacts in MuJoCo, unioned over the comparable demos.
+    """Graphs from the source demos' contacts in MuJoCo: each comparable demo's own, and their union.
 
     In phase k of arm r, the arm depends on everything connected to it by contacts during the phase and
     at its closing event (what the gripper or the held object touches within `EVENT_LOOKAHEAD` steps after
@@ -206,9 +249,11 @@ def infer_graphs(
     scene_to_graph = np.array([index.get(e.name, -1) for e in scene.entities])
     E = len(entities)
     adjacency = {arm: np.zeros((phases.counts[arm], E, E), dtype=bool) for arm in arms}
+    per_episode: dict[str, dict[str, np.ndarray]] = {}
     is_object = np.array([e not in arms for e in entities])
     for name in phases.comparable:
         ep = episodes[name]
+        own = per_episode[name] = {arm: np.zeros_like(adjacency[arm]) for arm in arms}
         touching = _contact_graphs(ep.states, scene, scene_to_graph, E, contact_tol)  # (T, E, E)
         T = len(ep)
         for arm in arms:
@@ -221,11 +266,12 @@ def infer_graphs(
                 window = touching[s : min(e + EVENT_LOOKAHEAD, T)].any(axis=0)
                 during = touching[s:e].any(axis=0)
                 group = _arm_group(window, index[arm], [index[o] for o in arms if o != arm])
-                A = adjacency[arm][k]
+                A = own[arm][k]
                 A[np.ix_(group, group)] = True
                 # Objects in contact with each other during the phase move together if resampled.
                 A |= during & is_object[:, None] & is_object[None, :]
-    return CausalGraphs(entities, arms, adjacency, origin="inferred")
+            adjacency[arm] |= own[arm]
+    return CausalGraphs(entities, arms, adjacency, origin="inferred", per_episode=per_episode)
 
 
 def _arm_group(window: np.ndarray, arm: int, others: list[int]) -> list[int]:

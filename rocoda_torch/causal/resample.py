@@ -207,16 +207,33 @@ class CounterfactualSampler:
         # Shared with the transform that owns this sampler, so that verdicts computed in one process (the
         # Dataset's, before its workers start) travel to the others.
         self._resampleable_cache: dict[tuple, list[Partition]] = {}
+        self._donor_cache: dict[tuple, list[str]] = {}
+        self._own = set(graphs.per_episode)  # demos with graphs of their own (inferred ones)
         self._settle_cache: dict[tuple[str, int, Partition, str], Verdict] = (
             {} if settle_cache is None else settle_cache
         )
 
-    def _resampleable(self, phase_tuples) -> list[Partition]:
-        """`graphs.resampleable`, once per set of phase combinations (it runs for every online item)."""
-        key = tuple(sorted({tuple(p) for p in phase_tuples}))
+    @staticmethod
+    def _phase_key(phase_tuples) -> tuple[tuple[int, ...], ...]:
+        return tuple(sorted({tuple(p) for p in phase_tuples}))
+
+    def _resampleable(self, source: str, phase_tuples) -> list[Partition]:
+        """`graphs.resampleable` in the source demo, once per set of phase combinations (it runs for every
+        online item)."""
+        key = (source, self._phase_key(phase_tuples))
         if key not in self._resampleable_cache:
-            self._resampleable_cache[key] = self.graphs.resampleable(key)
+            self._resampleable_cache[key] = self.graphs.resampleable(key[1], source)
         return list(self._resampleable_cache[key])
+
+    def donors_for(self, source: str, p: Partition, phase_tuples) -> list[str]:
+        """The source's donors in which partition `p` is free over these phases (see `CausalGraphs.free_in`):
+        where a donor's own arm touched it, its motion there is the arm's doing, not the partition's own."""
+        key = (source, p, self._phase_key(phase_tuples))
+        if key not in self._donor_cache:
+            self._donor_cache[key] = [
+                d for d in self._donors[source] if d not in self._own or self.graphs.free_in(p, key[2], d)
+            ]
+        return list(self._donor_cache[key])
 
     def donors(self, source: str) -> list[str]:
         """The demos `source` may take partitions and finger openings from, in the comparable order."""
@@ -257,13 +274,14 @@ class CounterfactualSampler:
         stat_key = self.segments[source][self.frame_segment[source][frames[-1]]].phases
         cf = Counterfactual(source, rows, self.states[source][rows].copy())
         if self.coherent:
-            self._fill(cf, self._resampleable(keys), 0, len(rows), rng, stat_key)
+            self._fill(cf, self._resampleable(source, keys), 0, len(rows), rng, stat_key, phase_tuples=keys)
             if self._fingers and len(keys) == 1:  # one joint segment: one donor's finger motion throughout
                 self._fill_fingers(cf, 0, len(rows), rng)
         else:
             for r, t in enumerate(rows):
                 seg = self.segments[source][self.frame_segment[source][t]]
-                self._fill(cf, self._resampleable([seg.phases]), r, r + 1, rng, seg.phases)
+                parts = self._resampleable(source, [seg.phases])
+                self._fill(cf, parts, r, r + 1, rng, seg.phases, phase_tuples=[seg.phases])
         if through is not None:
             picked = frames - rows[0]
             covered = cf.states
@@ -280,12 +298,15 @@ class CounterfactualSampler:
         cf.origins.update({f"{arm}.fingers": [("", t) for t in range(T)] for arm in self._fingers})
         previous: dict[Partition, str] = {}
         for seg in self.segments[source]:
-            parts = self._resampleable([seg.phases])
+            parts = self._resampleable(source, [seg.phases])
+            key = [seg.phases]
             if not self.coherent:  # every step on its own (CoDA)
                 for t in range(seg.start, seg.end):
-                    self._fill(cf, parts, t, t + 1, rng, seg.phases)
+                    self._fill(cf, parts, t, t + 1, rng, seg.phases, phase_tuples=key)
                 continue
-            previous = self._fill(cf, parts, seg.start, seg.end, rng, seg.phases, prefer=previous)
+            previous = self._fill(
+                cf, parts, seg.start, seg.end, rng, seg.phases, phase_tuples=key, prefer=previous
+            )
             self._fill_fingers(cf, seg.start, seg.end, rng, partial=True)
         return cf
 
@@ -375,17 +396,20 @@ class CounterfactualSampler:
         rng: np.random.Generator,
         stat_key: tuple[int, ...],
         *,
+        phase_tuples,
         prefer: dict[Partition, str] | None = None,
     ) -> dict[Partition, str]:
-        """Resample `partitions` over rows lo:hi of cf.states, validating against what is already there."""
+        """Resample `partitions` over rows lo:hi of cf.states (in the given phase combinations), validating
+        against what is already there."""
         labels = np.full(len(self.scene.entities) + 1, -1, dtype=np.int64)
         rows = cf.frames[lo:hi]
         chosen: dict[Partition, str] = {}
         order = rng.permutation(len(partitions))
-        others = self.donors(cf.source)
         for k, p in enumerate(partitions[i] for i in order):
+            others = self.donors_for(cf.source, p, phase_tuples)
             candidates = [others[i] for i in rng.permutation(len(others))]
-            if prefer and p in prefer:  # the donor this partition had in the previous segment goes first
+            # The donor this partition had in the previous segment goes first (if it may give it here).
+            if prefer and p in prefer and prefer[p] in candidates:
                 candidates.remove(prefer[p])
                 candidates.insert(0, prefer[p])
             candidates = candidates[: self.max_draws]
@@ -461,8 +485,8 @@ class CounterfactualSampler:
         keys = []
         for source in self.names:
             for i, seg in enumerate(self.segments[source]):
-                for p in self.graphs.resampleable([seg.phases]):
-                    keys += [(source, i, p, d) for d in self._donors[source]]
+                for p in self._resampleable(source, [seg.phases]):
+                    keys += [(source, i, p, d) for d in self.donors_for(source, p, [seg.phases])]
         return keys
 
     def precompute_settles(self, limit: int) -> int:

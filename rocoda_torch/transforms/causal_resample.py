@@ -148,7 +148,13 @@ class CausalResample:
             # Only when set: the caches made before the option existed stay valid.
             **({} if self.donors_per_source is None else {"donors_per_source": self.donors_per_source}),
             **({} if self.gripper_openings == "same_phase" else {"gripper_openings": self.gripper_openings}),
+            # Inferred graphs are each demo's own (since 2026-12-18; before, their union over the demos).
+            **({"graphs": "per_demo"} if self._per_demo_graphs else {}),
         }
+
+    @property
+    def _per_demo_graphs(self) -> bool:
+        return self.spec is None or (isinstance(self.spec, CausalGraphs) and bool(self.spec.per_episode))
 
     def __getstate__(self) -> dict[str, Any]:
         # The bound simulator stays in its process; a copy sent to a worker binds itself there.
