@@ -94,6 +94,16 @@ def test_a_run_stopped_and_resumed_equals_the_uninterrupted_run(tmp_path, traine
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (resumed / "summary.json").exists()
+    # Entered again once finished (the command rerun), the run trains nothing and keeps its summary.
+    again = train(cfg, resumed, progress=False)
+    assert again == json.loads((resumed / "summary.json").read_text())
+    assert np.isfinite(again["final_loss"]) and np.isfinite(again["train_steps_per_s"])
+    # Killed between its last checkpoint and its summary: the summary is written from the log.
+    (resumed / "summary.json").unlink()
+    late = train(cfg, resumed, progress=False)
+    last = json.loads((resumed / "train_log.jsonl").read_text().splitlines()[-1])
+    assert late["steps"] == 40 and late["final_loss"] == pytest.approx(last["loss"])
+    assert (resumed / "summary.json").exists()
 
 
 def test_a_run_folder_of_another_config_is_refused(tmp_path, trained):

@@ -313,7 +313,14 @@ def _loop(cfg, run, dataset, policy, optimizer, info, step, device, progress, st
     log.close()
     if bar is not None:
         bar.close()
+    stored = run / "summary.json"
+    if done_here == 0 and step >= cfg.steps and stored.exists():
+        # A finished run entered again (its command rerun): nothing was trained here, its summary stands.
+        return json.loads(stored.read_text())
     seconds = time.perf_counter() - started
+    if not losses:  # finished before this call, killed before its summary: the log's last loss
+        logged = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines() if line]
+        losses = [logged[-1]["loss"]] if logged else []
     summary = {
         "steps": step,
         "train_steps_per_s": (step - first_step) / seconds if seconds and step > first_step else float("nan"),
@@ -326,7 +333,7 @@ def _loop(cfg, run, dataset, policy, optimizer, info, step, device, progress, st
     if step >= cfg.steps:
         tmp = run / f".summary.json.partial-{os.getpid()}"
         tmp.write_text(json.dumps(summary, indent=2))
-        os.replace(tmp, run / "summary.json")
+        os.replace(tmp, stored)
     return summary
 
 
