@@ -35,12 +35,12 @@ def report(path: str) -> str:
                 len(sampler.donors_for(name, p, [seg.phases])) < len(sampler.donors(name)) for p in own
             )
     lines = [f"{path}: {len(graphs.per_episode)} comparable demos", graphs.describe()]
-    for phases in sorted(set(differ) | set(cut)):
+    for phases in sorted(k for k in set(differ) | set(cut) if differ[k] or cut[k]):
         lines.append(
             f"  joint phase {phases}: {differ[phases]} demo segments resample other partitions than "
             f"the union would; {cut[phases]} of their partitions have fewer donors"
         )
-    if not differ and not cut:
+    if not any(differ.values()) and not any(cut.values()):
         lines.append("  every demo's own graphs resample what their union does")
     return "\n".join(lines)
 
