@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import pickle
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -85,7 +86,10 @@ class LocalPool(Backend):
         fn, args = init
         out: list[Any] = []
         with ProcessPoolExecutor(
-            self.workers, mp_context=get_context("spawn"), initializer=fn, initargs=args
+            self.workers,
+            mp_context=get_context("spawn"),
+            initializer=_pool_worker_init,
+            initargs=(os.getpid(), fn, args),
         ) as pool:
             batch = self.batch_per_worker * self.workers if stop is not None else max(1, len(jobs))
             for start in range(0, len(jobs), batch):
@@ -99,6 +103,25 @@ class LocalPool(Backend):
 
     def describe(self) -> str:
         return f"local pool of {self.workers} processes"
+
+
+# How often a pool worker checks that the process that started it is alive.
+PARENT_CHECK_S = 0.5
+
+
+def _pool_worker_init(parent: int, fn: Callable[..., None], args: tuple) -> None:
+    """A pool worker's start: a watch on its parent, then the stage's initialiser. A spawned worker holds
+    both ends of the pool's job queue, so when the parent is killed (SIGKILL, the OOM killer) it waits on
+    that queue forever, a simulator and renderer held; the watch ends it once it has been orphaned."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="rocoda-parent-watch", daemon=True).start()
+    fn(*args)
 
 
 def backend_for(num_workers: int, backend: Backend | None = None) -> Backend:

@@ -138,3 +138,57 @@ def test_a_full_disk_fails_with_one_clear_message_and_no_complete_looking_cache(
     assert not any(f.endswith("manifest.json") for f in after["files"])
     assert not any(".partial" in f for f in after["files"])  # no half-written file left behind
     assert not any(f.endswith(".hdf5") for f in after["files"])
+
+
+POOL_SCRIPT = textwrap.dedent(
+    """
+    import os, sys, time
+    from pathlib import Path
+    from rocoda_torch.backends import LocalPool
+
+    def init(folder):
+        Path(folder, str(os.getpid())).write_text("")
+
+    def work(job):
+        time.sleep(120)
+        return job
+
+    if __name__ == "__main__":
+        LocalPool(workers=2).run_jobs((init, (sys.argv[1],)), work, [0, 1], key="orphans")
+    """
+)
+
+
+def _alive(pid: int) -> bool:
+    """Running, as opposed to gone or a zombie nobody reaped yet."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "\nState:\tZ" not in status
+
+
+def test_a_killed_driver_leaves_no_pool_worker_behind(tmp_path):
+    """SIGKILL the process that runs a local pool mid-job: its spawned workers (each holding a simulator
+    in real runs) must not live on as orphans."""
+    script = tmp_path / "pool_driver.py"
+    script.write_text(POOL_SCRIPT)
+    folder = tmp_path / "pids"
+    folder.mkdir()
+    driver = subprocess.Popen([sys.executable, str(script), str(folder)])
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(folder.iterdir())) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        workers = [int(p.name) for p in folder.iterdir()]
+        assert len(workers) == 2 and all(_alive(w) for w in workers)
+    finally:
+        driver.send_signal(signal.SIGKILL)
+        driver.wait()
+    deadline = time.monotonic() + 20
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [w for w in workers if _alive(w)]
+    for w in left:  # do not leave them running if the check fails
+        subprocess.run(["kill", "-9", str(w)], check=False)
+    assert left == [], f"pool workers {left} outlived their killed driver"
