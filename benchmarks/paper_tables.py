@@ -341,16 +341,22 @@ def row_config(table_name: str, row: str, seed: int, profile: dict, cache_dir: s
     )
 
 
-def read_store(path: Path) -> list[dict]:
+def read_store(path: Path, superseded: bool = False) -> list[dict]:
+    """The store's records. A record marked `superseded` (a library change made its data out of date; the
+    mark says which) stays in the file as history but is left out unless asked for: a rerun trains its
+    (table, row, seed) again, and neither a twin search nor the report uses it."""
     if not path.is_file():
         return []
     records = []
     for n, line in enumerate(path.read_text().splitlines(), 1):
         if line.strip():
             try:
-                records.append(json.loads(line))
+                record = json.loads(line)
             except json.JSONDecodeError:
                 print(f"warning: {path}:{n} is not a JSON record (skipped)", file=sys.stderr)
+                continue
+            if superseded or not record.get("superseded"):
+                records.append(record)
     return records
 
 

@@ -23,6 +23,7 @@ IMAGES = ROOT / "docs" / "images"
 
 def main() -> None:
     records = [json.loads(line) for line in STORE.read_text().splitlines() if line.strip()]
+    records = [r for r in records if not r.get("superseded")]  # as the report: out-of-date data left out
     tables: dict[str, list[dict]] = {}
     for r in records:
         tables.setdefault(r["table"], []).append(r)
