@@ -75,6 +75,8 @@ def augment(
             "successes": report.successes,
             "success_rate": round(report.success_rate, 4),
             "causes": report.causes,
+            "by_source": report.by_source,
+            "weak_sources": report.weak_sources(),
         }
     if causal:
         bar = Progress("CausalResample", progress)

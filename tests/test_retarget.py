@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from rocoda_torch.sim.expert import top_down
 from rocoda_torch.sim.record import collect_expert_demos, replay_actions
 from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import make_task
-from rocoda_torch.transforms.se3_retarget import SE3Retarget
+from rocoda_torch.transforms.se3_retarget import GenerationReport, SE3Retarget
 
 
 def random_pose(rng) -> np.ndarray:
@@ -96,6 +97,10 @@ def test_generated_demos_succeed_replay_and_record_provenance(stack):
     out, report = SE3Retarget(4).generate(stack, seed=3)
     assert len(out) == 4 and report.successes == 4 and report.attempts >= 4
     assert sum(report.causes.values()) == report.attempts
+    # Per source: the kept demos' own provenance says which source each followed.
+    followed = Counter(ep.provenance.params["segments"][0]["source"] for ep in out)
+    assert {k: v["successes"] for k, v in report.by_source.items() if v["successes"]} == dict(followed)
+    assert sum(v["attempts"] for v in report.by_source.values()) == report.attempts  # one source a trial
     env = TaskEnv(make_task("stack_three"))
     for ep in out:
         assert ep.provenance.augmentation == "SE3Retarget" and ep.provenance.seed == 3
@@ -251,3 +256,22 @@ def test_kept_demos_end_with_the_tower_standing(stack):
             for lower, upper in ((red, green), (green, blue)):
                 assert np.linalg.norm(upper[:2] - lower[:2]) < 0.021, ep.name
                 assert abs(upper[2] - lower[2] - 0.042) < 0.004, ep.name
+
+
+def test_weak_sources_are_those_failing_far_more_often_than_all_trials():
+    report = GenerationReport(
+        attempts=40,
+        successes=30,
+        causes={"success": 30, "task not achieved": 10},
+        action_kind="delta_pose",
+        by_source={
+            "demo_0": {"attempts": 12, "successes": 11},
+            "demo_1": {"attempts": 12, "successes": 12},
+            "demo_2": {"attempts": 10, "successes": 4},  # fails 60 %, all trials 25 %
+            "demo_3": {"attempts": 4, "successes": 2},  # 50 %, but too few trials to say
+            "demo_4": {"attempts": 2, "successes": 1},
+        },
+    )
+    assert report.weak_sources() == ["demo_2"]
+    assert report.weak_sources(min_attempts=4) == ["demo_2", "demo_3"]
+    assert report.weak_sources(factor=3.0) == []

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -32,10 +32,36 @@ class GenerationReport:
     successes: int
     causes: dict[str, int]  # failure cause -> count ("success" counts the successes)
     action_kind: str
+    # Source demo -> {"attempts", "successes"} of the trials that followed it (a trial counts once for each
+    # source it took a segment from; "(none)" for trials that failed before taking any): a source whose
+    # trials fail far more often than the others' is a demo worth looking at.
+    by_source: dict[str, dict[str, int]] = field(default_factory=dict)
 
     @property
     def success_rate(self) -> float:
         return self.successes / self.attempts if self.attempts else 0.0
+
+    def weak_sources(self, factor: float = 2.0, min_attempts: int = 5) -> list[str]:
+        """Sources, worst first, whose trials failed at least `factor` times as often as all the trials
+        did (over at least `min_attempts` trials)."""
+        overall = 1.0 - self.success_rate
+        weak = []
+        for name, n in self.by_source.items():
+            failed = 1.0 - n["successes"] / n["attempts"]
+            enough = name != "(none)" and n["attempts"] >= min_attempts
+            if enough and failed > 0 and failed >= factor * overall:
+                weak.append((failed, name))
+        return [name for _, name in sorted(weak, key=lambda x: (-x[0], x[1]))]
+
+
+def by_source(trials: list[Trial]) -> dict[str, dict[str, int]]:
+    counts: dict[str, dict[str, int]] = {}
+    for t in trials:
+        for name in dict.fromkeys(seg["source"] for seg in t.segments) or ["(none)"]:
+            n = counts.setdefault(name, {"attempts": 0, "successes": 0})
+            n["attempts"] += 1
+            n["successes"] += int(t.success)
+    return dict(sorted(counts.items()))
 
 
 class SE3Retarget:
@@ -139,7 +165,9 @@ class SE3Retarget:
         causes = Counter(("success" if t.success else t.cause) for t in trials)
         meta = make_env(episodes, action_kind=self._kind(episodes), options=self.sim).meta()
         meta.cameras = episodes.meta.cameras
-        report = GenerationReport(len(trials), len(demos), dict(causes), self._kind(episodes))
+        report = GenerationReport(
+            len(trials), len(demos), dict(causes), self._kind(episodes), by_source(trials)
+        )
         return EpisodeSet(demos, meta), report
 
     def __call__(self, episodes: EpisodeSet) -> EpisodeSet:
