@@ -20,6 +20,8 @@ gripper -1 opens and +1 closes.
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -34,10 +36,24 @@ ABS_IK_ITERS = 30
 _DAMPING_6 = DAMPING**2 * np.eye(6)
 OSC_KP = 150.0  # robosuite OSC_POSE's default stiffness, critically damped
 OSC_NULL_KP = 10.0
+_VEL_GAIN = -(2.0 * math.sqrt(OSC_KP) / OSC_KP)  # kd / kp, critically damped: torques per unit velocity
+_NULL_KD = 2.0 * math.sqrt(OSC_NULL_KP)
 JOINT_KP = 100.0  # joint-space PD of torque-driven arms given joint targets
 _RIDGE_6 = 1e-9 * np.eye(6)  # keeps the task-space inverses finite at a singular configuration
 _BLOCK_DIAGONAL = np.kron(np.eye(2), np.ones((3, 3)))
 REFRESH_EVERY = 5  # measured: docs/external.md
+
+try:  # numpy's LAPACK kernels without np.linalg's Python wrapper, whose checks cost more than the 7x7 solve
+    from numpy.linalg import _umath_linalg as _lapack
+
+    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return _lapack.solve(a, b, signature="dd->d")
+
+    def _inv(a: np.ndarray) -> np.ndarray:
+        return _lapack.inv(a, signature="d->d")
+
+except ImportError:  # pragma: no cover - a numpy without the private module: the same results, slower
+    _solve, _inv = np.linalg.solve, np.linalg.inv
 
 
 _XYZ, _YZX, _ZXY = [0, 1, 2], [1, 2, 0], [2, 0, 1]
@@ -273,8 +289,15 @@ class ArmController:
         return np.concatenate((xpos, xmat, d.qpos[self._q], d.qvel[self._v], d.qfrc_bias[self._v], one))
 
     def substep(self) -> None:
-        """Torques of a torque-driven arm for the next physics substep."""
-        tau = self._torques()
+        """Torques of a torque-driven arm for the next physics substep (`_torques` inlined: this runs at
+        every substep, where each Python call counts)."""
+        if self._law is None or self._substep_count % self.refresh_every == 0:
+            if self._inputs is None:
+                self._bind_state_views()
+            self._law = self._law_matrix()
+        self._substep_count += 1
+        z = np.concatenate(self._inputs, out=self._z) if self._inputs_direct else self._state_vector()
+        tau = np.matmul(self._law, z, out=self._tau)
         np.maximum(tau, self._tau_lo, out=tau)  # two ufuncs: cheaper than np.clip's wrapper
         if self._geared:
             np.minimum(tau, self._tau_hi, out=tau)
@@ -318,7 +341,7 @@ class ArmController:
             return W
         mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self.site)
         J = self._jac[:, dof]
-        X = np.linalg.solve(M, J.T)  # M^-1 J^T
+        X = _solve(M, J.T)  # M^-1 J^T (M is a mass matrix: never singular)
         # The inverse task-space inertia, then its block-diagonal part beside it: position and orientation
         # decoupled, each with its own task-space inertia (robosuite's default), and the full one for the
         # null-space projection. One call inverts both (the block-diagonal part's inverse is its blocks').
@@ -326,20 +349,21 @@ class ArmController:
         np.matmul(J, X, out=pair[0])
         np.multiply(pair[0], _BLOCK_DIAGONAL, out=pair[1])
         pair += _RIDGE_6
-        lam, lam_pr = np.linalg.inv(pair)
+        lam, lam_pr = _inv(pair)
         A = np.empty((n, 6))  # torques per unit pose error
         np.matmul(J[:3].T, lam_pr[:3, :3], out=A[:, :3])
         np.matmul(J[3:].T, lam_pr[3:, 3:], out=A[:, 3:])
         A *= OSC_KP
         # Null-space pull to the rest pose, projected (I - J^T Jbar^T) so it does not move the end effector.
         null = (self._eye - J.T @ (lam @ X.T)) @ M
-        kd = 2.0 * np.sqrt(OSC_KP)
         # e_pos = goal - x; e_rot = robosuite's orientation error, half the sum of the cross products of the
-        # current and goal axes, linear in the entries of the current rotation matrix R.
-        W[:, :3] = -A[:, :3]
-        W[:, 3:12] = A[:, 3:] @ self._rot_error
-        W[:, 12 : 12 + n] = -OSC_NULL_KP * null
-        W[:, 12 + n : 12 + 2 * n] = -(kd / OSC_KP) * (A @ J) - 2.0 * np.sqrt(OSC_NULL_KP) * null
+        # current and goal axes, linear in the entries of the current rotation matrix R. Written into W
+        # without temporaries (the same floating-point operations).
+        np.negative(A[:, :3], out=W[:, :3])
+        np.matmul(A[:, 3:], self._rot_error, out=W[:, 3:12])
+        np.multiply(null, -OSC_NULL_KP, out=W[:, 12 : 12 + n])
+        damping = np.multiply(A @ J, _VEL_GAIN, out=W[:, 12 + n : 12 + 2 * n])
+        damping -= _NULL_KD * null
         W[:, -1] = A[:, :3] @ self.goal[:3, 3] + OSC_NULL_KP * (null @ self.q_rest)
         return W
 
