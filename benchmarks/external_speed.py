@@ -23,7 +23,7 @@ from se3_speed import timed_trials
 
 from rocoda_torch.datasets.frame_cache import build_frame_cache
 from rocoda_torch.io import read_robomimic
-from rocoda_torch.sim.boundary import make_env
+from rocoda_torch.sim.boundary import SimOptions, make_env
 from rocoda_torch.transforms import CausalResample, SE3Retarget
 
 FIXTURES = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "robosuite"
@@ -70,12 +70,12 @@ def on_all_cores(cores: set[int], fn, *args):
             os.sched_setaffinity(0, pinned)
 
 
-def parallel_render_rate(counterfactuals, workers: int) -> float:
+def parallel_render_rate(counterfactuals, workers: int, sim: SimOptions | None = None) -> float:
     """States/s of the Dataset's frame cache (both 84x84 cameras) rendered by `workers` processes, their
     start (spawn, imports, the scene) included."""
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
-        build_frame_cache(counterfactuals, Path(folder), CAMERAS, (84, 84), num_workers=workers)
+        build_frame_cache(counterfactuals, Path(folder), CAMERAS, (84, 84), sim=sim, num_workers=workers)
         return counterfactuals.total_samples / (time.perf_counter() - start)
 
 
@@ -180,6 +180,8 @@ def main() -> None:
         r_any = any_step.retargeter(episodes.without_frames())
         wins_any = sum(r_any.attempt(0, i).success for i in range(attempts))
         render_all = on_all_cores(cores, parallel_render_rate, counterfactuals, workers)
+        fast = SimOptions(reflections=False)
+        render_fast = on_all_cores(cores, parallel_render_rate, counterfactuals, workers, fast)
         # More trials on the pool than in this process: each worker's start (spawn, imports, the scene and
         # its inferred signals, some seconds) is paid once, as in a real generation run.
         se3_all, demos_all = on_all_cores(cores, parallel_trial_rate, episodes, 4 * attempts, workers)
@@ -196,6 +198,7 @@ def main() -> None:
                 f"accepted)",
                 f"{cf['rendered_per_s']:.1f} ({faces // 1000}k mesh faces)",
                 f"{render_all:.1f}",
+                f"{render_fast:.1f}",
                 f"{attempts / elapsed:.2f}",
                 f"{se3_all:.2f}",
                 f"{wins}/{attempts} ({100 * wins / attempts:.0f}%); at any step {wins_any}/{attempts}",
@@ -211,6 +214,7 @@ def main() -> None:
                 cf_rendered_states_per_s=cf["both_per_s"],
                 se3_trials_per_s=attempts / elapsed,
                 cf_rendered_states_per_s_all_cores=render_all,
+                cf_rendered_states_per_s_all_cores_noreflect=render_fast,
                 se3_trials_per_s_all_cores=se3_all,
                 se3_success_rate=wins / attempts,
                 se3_success_rate_any_step=wins_any / attempts,
@@ -225,7 +229,8 @@ def main() -> None:
         f"worker processes (`num_build_workers={workers}`), and {4 * attempts} trials of "
         f"`SE3Retarget.generate(num_workers={workers})`, each timed from its workers' start (spawn, "
         "imports, scene) to the last result; the pool's demos are those of the trials run in this process "
-        "(checked, array for array).\n\n"
+        "(checked, array for array). 'No reflections' is the same frame cache built with "
+        "`SimOptions(reflections=False)`, the mirror pass of the reflective materials left out.\n\n"
         f"- counterfactual states / s: CausalResample in episode mode, {per_episode} counterfactuals per "
         "demo, every state validated in MuJoCo (contacts, fixture penetration, settling) and rendered for "
         "both 84x84 cameras, from start to end (building the scene, phases and graphs included); the two "
@@ -250,6 +255,7 @@ def main() -> None:
                 "validated / s",
                 "rendered / s",
                 f"rendered / s, {workers} processes",
+                f"rendered / s, {workers} processes, no reflections",
                 "SE3 trials / s",
                 f"SE3 trials / s, {workers} processes",
                 "SE3 successes",
@@ -264,8 +270,8 @@ def main() -> None:
         f"trials/s (10x NVIDIA MimicGen's {MIMICGEN_TRIALS_PER_S:.2f} on robosuite 1.4.1 Stack, without "
         "cameras, at its 93 % success); physics ratio <= 2; re-render diff <= 1.\n\n"
         "Where the rendering time goes (Panda file, both 84x84 cameras, states/s, one core): each row leaves "
-        "one part of robosuite's visual setup out; the last column is the mean difference from the frames "
-        "as recorded (grey levels). The robot's and the pedestal's visual meshes (the faces counted above) "
+        "one part of robosuite's visual setup out; the last column is the mean difference from the full "
+        "render (grey levels). The robot's and the pedestal's visual meshes (the faces counted above) "
         "are most of the cost, and the 1 % floor reflection draws them twice.\n\n"
         + table(["render", "states / s", "mean diff"], breakdown)
     )

@@ -28,7 +28,7 @@ from .episodes import Episode, EpisodeSet, fingerprint
 from .errors import UsageError
 from .io.robomimic import read_robomimic, write_robomimic
 from .progress import Progress
-from .sim.boundary import SimOptions, make_env
+from .sim.boundary import SimOptions, make_env, render_key
 from .sim.frames import render_frames
 
 
@@ -96,6 +96,11 @@ def augment(
     current = _common_obs(current)
     if render:
         current = _render(current, list(render), size, sim, progress, workers, backend)
+        summary["rendered"] = {
+            "cameras": list(render),
+            "size": size,
+            "reflections": (sim or SimOptions()).reflections,
+        }
     current = _renamed(current, episodes)
     write_robomimic(current, out)
     summary.update(out=os.fspath(out), demos=len(current), samples=current.total_samples)
@@ -160,7 +165,7 @@ def _render(
             cameras,
             (size, size),
             keep,
-            key=run_key("augment_render", fingerprint(episodes), cameras, size),
+            key=run_key("augment_render", fingerprint(episodes), cameras, size, render_key(sim)),
             sim=sim,
             num_workers=workers,
             backend=backend,

@@ -97,6 +97,39 @@ def test_rerender_matches_recorded_frames(recorded, envs):
         assert np.mean(whole) <= 1.6, (cam, whole)
 
 
+def test_frames_without_reflections_differ_from_the_full_render_only_on_the_floor(recorded, envs):
+    """SimOptions(reflections=False): the reflective floor stops mirroring the scene (the render's cost,
+    docs/external.md), every other pixel is the full render's, the episodes' stages are unaffected, and the
+    full render of another simulator of the same file keeps its reflections (models are shared)."""
+    name, episodes = recorded
+    full = envs[name]
+    fast = make_env(episodes, options=SimOptions(reflections=False))
+    assert full.model.mat_reflectance.max() > 0  # robosuite's floor reflects: the check below can fail
+    assert fast.model.mat_reflectance.max() == 0
+    assert SimOptions(reflections=False).config() == SimOptions().config()  # episode caches are shared
+    assert SimOptions(reflections=False).render_key() != SimOptions().render_key()
+    floor = full.model.geom("floor").id
+    on_floor, off_floor, recorded_diff = [], [], []
+    for ep in list(episodes)[:2]:
+        for t in (0, len(ep) // 2):
+            state = np.asarray(ep.states)[t]
+            renders = []
+            for env in (full, fast):
+                env.set_render_state(state)
+                renders.append(env.scene.render("agentview", 84, 84).astype(np.float64))
+            seg = full.scene.render("agentview", 84, 84, segmentation=True)[:, :, 0]
+            diff = np.abs(renders[0] - renders[1]).mean(axis=-1)
+            on_floor.append(diff[seg == floor].mean())
+            off_floor.append(diff[seg != floor].mean())
+            recorded_frame = np.asarray(ep.obs["agentview_image"][t], dtype=np.float64)
+            recorded_diff.append(np.abs(renders[1][::-1] - recorded_frame).mean())
+    assert np.mean(on_floor) > 0.2, on_floor  # the arm's reflection is gone
+    assert np.mean(off_floor) < 0.05, off_floor
+    assert np.mean(recorded_diff) <= 1.6, recorded_diff  # as the full render's bound above
+    with pytest.raises(TypeError, match="reflections must be True or False"):
+        SimOptions(reflections="no")
+
+
 def test_recorded_scene_is_understood(recorded, envs):
     name, episodes = recorded
     env = envs[name]
@@ -449,8 +482,10 @@ def test_augment_renders_on_two_workers_the_frames_robosuite_recorded(tmp_path, 
     out = tmp_path / "rendered.hdf5"
     cam = "robot0_eye_in_hand"  # it does not see the floor, whose texture MuJoCo 4 lays out anew
     args = ["augment", str(FILES["panda"]), "--out", str(out), "--causal", "1", "--render", cam]
-    assert main([*args, "--workers", "2", "--quiet"]) == 0
+    # Without reflections: the wrist camera sees no reflective floor, so its frames are still robosuite's.
+    assert main([*args, "--workers", "2", "--no-reflections", "--quiet"]) == 0
     summary = json.loads(capsys.readouterr().out)
+    assert summary["rendered"] == {"cameras": [cam], "size": 84, "reflections": False}
     source = read_robomimic(FILES["panda"])
     back = read_robomimic(out)
     assert len(back) == len(source) + summary["causal"]["counterfactuals"]

@@ -31,7 +31,7 @@ from ..episodes import EpisodeSet, fingerprint
 from ..io.h5cache import open_readonly, read_rows
 from ..io.robomimic import read_robomimic
 from ..progress import Progress
-from ..sim.boundary import SimOptions, make_env
+from ..sim.boundary import SimOptions, make_env, render_key
 from ..sim.env import ControlledEnv
 from ..sim.tasks import is_builtin
 from ..transforms.compose import Compose
@@ -247,7 +247,7 @@ class AugmentedDemoDataset(Dataset):
                 "frame_cache cannot be combined with an online CausalResample: "
                 "its frames are new for every item"
             )
-        paths = frame_cache_paths(self.cache.dir, self.cameras, self.image_size)
+        paths = frame_cache_paths(self.cache.dir, self.cameras, self.image_size, render_key(self.sim))
         missing = [cam for cam, path in paths.items() if not path.exists()]
         if not missing:
             return paths

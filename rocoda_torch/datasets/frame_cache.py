@@ -20,13 +20,17 @@ import numpy as np
 
 from ..backends import Backend, run_key
 from ..episodes import EpisodeSet
-from ..sim.boundary import SimOptions
+from ..sim.boundary import SimOptions, render_key
 from ..sim.frames import FrameChunk, render_frames
 
 
-def frame_cache_paths(folder: Path, cameras: Sequence[str], size: tuple[int, int]) -> dict[str, Path]:
+def frame_cache_paths(
+    folder: Path, cameras: Sequence[str], size: tuple[int, int], variant: str = ""
+) -> dict[str, Path]:
+    """camera -> its frame cache file; `variant` is the render's `SimOptions.render_key` (frames made
+    another way are another file)."""
     h, w = size
-    return {cam: folder / f"frames_{cam}_{h}x{w}.hdf5" for cam in cameras}
+    return {cam: folder / f"frames_{cam}_{h}x{w}{variant}.hdf5" for cam in cameras}
 
 
 def build_frame_cache(
@@ -44,7 +48,8 @@ def build_frame_cache(
     the same episodes may have made the others). `progress(n)` is told of every n states written."""
     import h5py
 
-    paths = frame_cache_paths(folder, cameras, size)
+    variant = render_key(sim)
+    paths = frame_cache_paths(folder, cameras, size, variant)
     missing = tuple(cam for cam, path in paths.items() if not path.exists())
     if not missing:
         return paths
@@ -73,7 +78,9 @@ def build_frame_cache(
             missing,
             size,
             write,
-            key=run_key("frame_cache", str(folder), missing, h, w),  # the folder is the episodes' cache
+            key=run_key(
+                "frame_cache", str(folder), missing, h, w, variant
+            ),  # the folder is the episodes' cache
             sim=sim,
             num_workers=num_workers,
             backend=backend,

@@ -41,10 +41,21 @@ class SimOptions:
     # Torque-driven arms: physics substeps between two computations of the operational-space law's
     # matrices (1 recomputes them at every substep, as robosuite does; docs/external.md has the trade-off)
     osc_refresh_every: int = REFRESH_EVERY
+    # Rendering only: False leaves out the mirror reflections of reflective materials (robosuite's floor
+    # reflects 1 %), which draw the whole scene a second time for every frame; on a software renderer
+    # frames come about 2.4x faster, a fifth of a grey level from the full render (docs/external.md).
+    reflections: bool = True
 
     def __post_init__(self) -> None:
         if int(self.osc_refresh_every) < 1:
             raise ValueError(f"SimOptions.osc_refresh_every must be >= 1, got {self.osc_refresh_every!r}")
+        if not isinstance(self.reflections, bool):
+            raise TypeError(f"SimOptions.reflections must be True or False, got {self.reflections!r}")
+
+    def render_key(self) -> str:
+        """What changes the frames but no stage's episodes (so not in `config`): a suffix for the names
+        and run keys of rendered frames, empty for the full render."""
+        return "" if self.reflections else "_noreflect"
 
     def config(self) -> dict[str, Any]:
         """What changes a stage's output, JSON-able (stages put it in their cache keys)."""
@@ -78,11 +89,17 @@ def make_env(
         objects=opts.objects,
         success=opts.success,
         osc_refresh_every=opts.osc_refresh_every,
+        reflections=opts.reflections,
     )
+
+
+def render_key(options: SimOptions | None) -> str:
+    """`SimOptions.render_key` of the options, or of the defaults."""
+    return (options or SimOptions()).render_key()
 
 
 def needs_model_file(episodes: EpisodeSet) -> bool:
     return not is_builtin(episodes.meta.env_args)
 
 
-__all__ = ["SimOptions", "make_env", "needs_model_file"]
+__all__ = ["SimOptions", "make_env", "needs_model_file", "render_key"]

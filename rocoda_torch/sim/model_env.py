@@ -14,6 +14,7 @@ vary), apart from each other, and settled.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -54,6 +55,7 @@ class ModelFileEnv(ControlledEnv):
         objects: Mapping[str, str] | Sequence[str] | None = None,
         success: Callable[[Scene], bool] | None = None,
         osc_refresh_every: int = REFRESH_EVERY,
+        reflections: bool = True,
     ) -> None:
         where_file = episodes.path or "the episodes"
         if not len(episodes):
@@ -70,6 +72,9 @@ class ModelFileEnv(ControlledEnv):
         self.model_xml = xml
         where = f"{where_file}, demo {first.name!r}, attribute model_file"
         model = load_model(xml, asset_roots, where=where)
+        if not reflections:  # rendering only (physics never reads a material), on a copy: models are shared
+            model = copy.copy(model)
+            model.mat_reflectance[:] = 0.0
         self._check_models_agree(episodes, model, asset_roots, where_file)
         state_size = 1 + model.nq + model.nv
         for ep in episodes:
