@@ -130,6 +130,27 @@ def test_frames_without_reflections_differ_from_the_full_render_only_on_the_floo
         SimOptions(reflections="no")
 
 
+def test_a_recoloured_recorded_scene_leaves_other_simulators_of_the_file_as_they_were(recorded, envs):
+    """Compiled models are cached per process: a scene's appearance changes (here an object recoloured,
+    as an evaluation variant does) must stay in its own simulator."""
+    name, episodes = recorded
+    other = envs[name]
+    mine = make_env(episodes)
+    state = np.asarray(episodes[0].states)[0]
+    other.set_render_state(state)
+    before = other.scene.render("agentview", 84, 84).copy()
+    obj = next(e.name for e in mine.scene.entities if e.kind == "object")
+    geoms = mine.scene.entity_geoms(obj)
+    rgba_before = other.model.geom_rgba[geoms].copy()
+    mine.scene.set_entity_rgba(obj, (1.0, 0.0, 1.0, 1.0))
+    mine.set_render_state(state)
+    recoloured = mine.scene.render("agentview", 84, 84)
+    assert np.abs(recoloured.astype(int) - before.astype(int)).mean() > 0.05  # the check below can fail
+    np.testing.assert_array_equal(other.model.geom_rgba[geoms], rgba_before)
+    other.set_render_state(state)
+    np.testing.assert_array_equal(other.scene.render("agentview", 84, 84), before)
+
+
 def test_recorded_scene_is_understood(recorded, envs):
     name, episodes = recorded
     env = envs[name]

@@ -71,9 +71,10 @@ class ModelFileEnv(ControlledEnv):
         xml = xml.decode() if isinstance(xml, bytes) else str(xml)
         self.model_xml = xml
         where = f"{where_file}, demo {first.name!r}, attribute model_file"
-        model = load_model(xml, asset_roots, where=where)
-        if not reflections:  # rendering only (physics never reads a material), on a copy: models are shared
-            model = copy.copy(model)
+        # Its own copy: the compiled model is cached per process, and what a scene changes in it (colours,
+        # materials, lights, the reflections below) must stay in this simulator.
+        model = copy.copy(load_model(xml, asset_roots, where=where))
+        if not reflections:  # rendering only: physics never reads a material
             model.mat_reflectance[:] = 0.0
         self._check_models_agree(episodes, model, asset_roots, where_file)
         state_size = 1 + model.nq + model.nv
