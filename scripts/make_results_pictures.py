@@ -1,7 +1,9 @@
 """The rollout pictures of docs/results.md: for each table in the results store, the first rollout of the
 first seed of every row on the table's latest profile (the strip `rocoda eval` saved beside the run),
 labelled with the row's success rate and its subtasks. Writes docs/images/paper_rollouts_<table>.png.
-Needs the run folders the records point at (on the machine that ran them)."""
+Needs the run folders the records point at (on the machine that ran them): a table with a row whose strip
+is missing keeps its picture as it is (a fresh machine must not replace the committed pictures with
+partial ones), unless `--partial` is given."""
 
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ IMAGES = ROOT / "docs" / "images"
 
 
 def main() -> None:
+    partial = "--partial" in sys.argv[1:]
     records = [json.loads(line) for line in STORE.read_text().splitlines() if line.strip()]
     records = [r for r in records if not r.get("superseded")]  # as the report: out-of-date data left out
     tables: dict[str, list[dict]] = {}
@@ -43,7 +46,10 @@ def main() -> None:
             signals = ", ".join(f"{k} {100 * v:.0f}%" for k, v in ev["signal_rates"].items())
             text = f"{r['row']} (seed {r['seed']}): success {100 * ev['success_rate']:.0f}%; {signals}"
             rows.append(label(np.asarray(Image.open(strip).convert("RGB")), text))
-        if not rows:
+        missing = sorted({r["row"] for r in recs} - seen)
+        if not rows or (missing and not partial):
+            if rows:
+                print(f"kept docs/images/paper_rollouts_{table}.png: no strip for {missing}", file=sys.stderr)
             continue
         width = max(x.shape[1] for x in rows)
         rows = [np.pad(x, ((0, 0), (0, width - x.shape[1]), (0, 0))) for x in rows]
