@@ -22,10 +22,17 @@ from rocoda_torch.sim.record import collect_expert_demos
 
 BUILD = textwrap.dedent(
     """
-    import json, sys
+    import json, os, sys, time
+    from pathlib import Path
     from rocoda_torch.datasets import AugmentedDemoDataset
     from rocoda_torch.transforms import CausalResample, SE3Retarget
     source, cache = sys.argv[1], sys.argv[2]
+    if len(sys.argv) > 4:  # a start line: build only once every builder has imported
+        barrier, n = Path(sys.argv[3]), int(sys.argv[4])
+        (barrier / f"ready-{os.getpid()}").touch()
+        deadline = time.monotonic() + 300
+        while len(list(barrier.glob("ready-*"))) < n and time.monotonic() < deadline:
+            time.sleep(0.01)
     ds = AugmentedDemoDataset(source, [SE3Retarget(3), CausalResample(num_per_episode=1)], cameras=[],
                               cache_dir=cache, progress=False)
     print(json.dumps({**ds.build_log, "episodes": len(ds.episodes), "dir": str(ds.cache.dir)}), flush=True)
@@ -33,8 +40,9 @@ BUILD = textwrap.dedent(
 )
 
 
-def build_command(source: Path, cache: Path) -> list[str]:
-    return [sys.executable, "-c", BUILD, str(source), str(cache)]
+def build_command(source: Path, cache: Path, start_line: tuple[Path, int] | None = None) -> list[str]:
+    extra = [str(start_line[0]), str(start_line[1])] if start_line else []
+    return [sys.executable, "-c", BUILD, str(source), str(cache), *extra]
 
 
 @pytest.fixture(scope="module")
@@ -62,9 +70,17 @@ def final_arrays(folder: Path) -> dict[str, np.ndarray]:
 
 
 def test_two_concurrent_builders_do_the_work_once_and_agree(source, reference, tmp_path):
+    # Both start building together (a start line after their imports): on a loaded machine one process's
+    # imports can outlast the other's whole build, and then nothing runs concurrently.
+    start_line = tmp_path / "start_line"
+    start_line.mkdir()
+    cache = tmp_path / "cache"
     procs = [
         subprocess.Popen(
-            build_command(source, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            build_command(source, cache, (start_line, 2)),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         for _ in range(2)
     ]
