@@ -13,7 +13,7 @@ demo: setup
 
 test: setup
 	$(VENV)/bin/ruff check .
-	ROCODA_REQUIRE_ROBOSUITE=1 ROCODA_REQUIRE_RAY=1 $(VENV)/bin/python -m pytest -q
+	ROCODA_REQUIRE_ROBOSUITE=1 ROCODA_REQUIRE_RAY=1 ROCODA_REQUIRE_NATIVE=1 $(VENV)/bin/python -m pytest -q
 
 bench: setup
 	$(VENV)/bin/python benchmarks/sim_speed.py --quick

@@ -25,45 +25,28 @@ from rocoda_torch.transforms.se3_retarget import SE3Retarget
 
 def recorded_physics(r, attempts: int) -> list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
     """The physics the trials (0, i), i < attempts, ran: per trial, for every control step, the positions
-    and velocities it started from and the controls of each of its physics substeps. The seeded trials are
-    run again with a recorder on the env, so that the timed run carries no recording."""
+    and velocities it started from and the controls of each of its physics substeps (the env's
+    `control_log`, whichever law computed them). The seeded trials are run again with the recording on,
+    so that the timed run carries none."""
     env = r.env
     d = env.scene.data
-    trial: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    controls: list[np.ndarray] = []
+    trial: list[tuple[np.ndarray, np.ndarray]] = []
     original_step = env.step
-    torque_driven = list(env._substepped)
-    originals = {id(c): c.substep for c in torque_driven}
 
     def step(action):
-        start = (d.qpos.copy(), d.qvel.copy())
-        controls.clear()
+        trial.append((d.qpos.copy(), d.qvel.copy()))
         original_step(action)
-        # Position servos hold one control over the step's substeps; torque-driven arms set one each.
-        applied = np.array(controls) if controls else np.repeat(d.ctrl[None], env.substeps, axis=0)
-        trial.append((*start, applied))
-
-    def recorder(ctrl):
-        def substep():
-            originals[id(ctrl)]()
-            if ctrl is torque_driven[-1]:  # every arm has set its torques for this substep
-                controls.append(d.ctrl.copy())
-
-        return substep
 
     trials = []
     env.step = step
-    for ctrl in torque_driven:
-        ctrl.substep = recorder(ctrl)
     try:
         for i in range(attempts):
-            trial = []
+            trial, env.control_log = [], []
             r.attempt(0, i)
-            trials.append(trial)
+            trials.append([(*start, ctrl) for start, ctrl in zip(trial, env.control_log, strict=True)])
     finally:
         del env.step
-        for ctrl in torque_driven:
-            del ctrl.substep
+        env.control_log = None
     return trials
 
 

@@ -4,9 +4,11 @@ and checked with plain MuJoCo calls and, where its environment is installed, by 
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -18,6 +20,7 @@ import torch
 from rocoda_torch.cli import main
 from rocoda_torch.datasets import AugmentedDemoDataset
 from rocoda_torch.io import read_robomimic
+from rocoda_torch.sim import native
 from rocoda_torch.sim.boundary import SimOptions, make_env
 from rocoda_torch.sim.model_file import asset_roots, prepare_xml
 from rocoda_torch.transforms import CausalResample, SE3Retarget
@@ -469,8 +472,8 @@ def test_torque_law_is_robosuites_osc_and_its_refresh_interval_trades_little(rec
         mujoco.mj_step1(m, d)
         expected = _robosuite_osc_torques(m, d, ctrl)
         assert np.allclose(ctrl._torques(), expected, rtol=1e-6, atol=1e-6), t
-    # Refreshing the law's matrices every 5 substeps (the default) instead of every one: the replayed arm
-    # stays within a few mrad of the exact law's over a whole demo.
+    # Refreshing the law's matrices every 5 substeps (half the Python law's cost) instead of every one
+    # (the default): the replayed arm stays within a few mrad of the exact law's over a whole demo.
     paths = {}
     for every in (1, 5):
         env = make_env(episodes, options=SimOptions(osc_refresh_every=every))
@@ -484,6 +487,91 @@ def test_torque_law_is_robosuites_osc_and_its_refresh_interval_trades_little(rec
     assert np.abs(paths[5] - paths[1]).max() < 0.02
     with pytest.raises(ValueError, match="osc_refresh_every"):
         SimOptions(osc_refresh_every=0)
+
+
+def _require_native():
+    if not native.enabled():
+        if os.environ.get("ROCODA_REQUIRE_NATIVE") == "1":  # `make test`: setup installs a C compiler
+            pytest.fail("the compiled torque controller (rocoda_torch/sim/osc_native.c) did not build")
+        pytest.skip("no C compiler here: torque-driven arms use the Python law")
+
+
+def test_compiled_control_step_computes_robosuites_law(recorded):
+    """osc_native.c runs a control step's substeps with the law in C: its first substep's torques are
+    robosuite's formula, its law matrix is the Python law's in both drives (pose and joint targets), and
+    a recorded demo replays to the joints the Python law reaches (they differ in the order of sums)."""
+    _require_native()
+    _, episodes = recorded
+    ep = episodes[0]
+    states, actions = np.asarray(ep.states), np.asarray(ep.actions)
+    env = make_env(episodes, options=SimOptions(osc_refresh_every=1))
+    ctrl = next(iter(env.controllers.values()))
+    m, d = env.model, env.scene.data
+    for t in (0, 20, 40):
+        env.start_episode(states[t])
+        ctrl.apply_delta(actions[t])
+        ctrl.begin_control_step()
+        mujoco.mj_step1(m, d)
+        lo, hi = m.actuator_ctrlrange[ctrl.act_idx].T  # robosuite clips to the actuators' ranges
+        expected = np.clip(_robosuite_osc_torques(m, d, ctrl), lo, hi)
+        env.start_episode(states[t])
+        env.control_log = []
+        env.step(actions[t])
+        env.control_log, (log,) = None, env.control_log
+        assert env._native, "the compiled step ran"
+        assert np.allclose(log[0, ctrl.act_idx], expected, rtol=1e-6, atol=1e-6), t
+    lib = native.library()
+    for joint_goal in (None, states[30, 1:][ctrl.qpos_idx] + 0.05):
+        env.start_episode(states[30])
+        if joint_goal is None:
+            ctrl.apply_delta(actions[30])
+        else:
+            ctrl.apply_joints(joint_goal, -1.0)
+        arm = ctrl.native_arm()
+        ctrl.begin_control_step()
+        ctrl.update_native_arm(arm)
+        mujoco.mj_step1(m, d)
+        assert lib.rocoda_law_matrix(m._address, d._address, ctypes.byref(arm)) == 0
+        python_law = ctrl._law_matrix()
+        assert np.abs(ctrl._native_buffers["law"] - python_law).max() <= 1e-12 * np.abs(python_law).max()
+    paths = {}
+    for compiled in (True, False):
+        env = make_env(episodes)
+        env.native_control = compiled
+        env.start_episode(states[0])
+        qi = next(iter(env.controllers.values())).qpos_idx
+        paths[compiled] = np.array([(env.step(a), env.get_state()[1:][qi])[1] for a in actions])
+        assert bool(env._native) == compiled
+    assert np.abs(paths[True] - paths[False]).max() < 1e-3
+
+
+def test_without_a_compiler_the_python_law_runs_and_says_so(tmp_path):
+    """Where osc_native.c cannot be built (here: `CC` names no program, and a fresh cache has no library
+    built before), a warning says why and torque-driven arms step with the Python law."""
+    script = (
+        "import warnings, numpy as np\n"
+        "from rocoda_torch.io import read_robomimic\n"
+        "from rocoda_torch.sim import native\n"
+        "from rocoda_torch.sim.boundary import make_env\n"
+        "with warnings.catch_warnings(record=True) as caught:\n"
+        "    warnings.simplefilter('always')\n"
+        "    assert native.library() is None\n"
+        "print(caught[0].message)\n"
+        f"eps = read_robomimic({str(FILES['panda'])!r})\n"
+        "env = make_env(eps)\n"
+        "env.start_episode(np.asarray(eps[0].states)[0])\n"
+        "env.step(np.asarray(eps[0].actions)[0])\n"
+        "assert env._native is False\n"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", script],
+        env={**os.environ, "CC": str(tmp_path / "no-such-cc"), "ROCODA_CACHE": str(tmp_path / "cache")},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr
+    assert "no-such-cc could not run" in run.stdout and "Python law" in run.stdout
 
 
 def test_waiting_for_the_torque_driven_hand_keeps_more_trials(recorded):

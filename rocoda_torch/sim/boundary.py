@@ -39,7 +39,8 @@ class SimOptions:
     # function, so that worker processes can use it)
     success: Callable[[Scene], bool] | None = None
     # Torque-driven arms: physics substeps between two computations of the operational-space law's
-    # matrices (1 recomputes them at every substep, as robosuite does; docs/external.md has the trade-off)
+    # matrices (1, the default, recomputes them at every substep, as robosuite does; docs/external.md has
+    # the trade-off)
     osc_refresh_every: int = REFRESH_EVERY
     # Rendering only: False leaves out the mirror reflections of reflective materials (robosuite's floor
     # reflects 1 %), which draw the whole scene a second time for every frame; on a software renderer

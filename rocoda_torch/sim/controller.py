@@ -25,6 +25,7 @@ import math
 import mujoco
 import numpy as np
 
+from . import native
 from .arms import joint_addresses, name_ids
 from .scene import Scene
 
@@ -41,7 +42,9 @@ _NULL_KD = 2.0 * math.sqrt(OSC_NULL_KP)
 JOINT_KP = 100.0  # joint-space PD of torque-driven arms given joint targets
 _RIDGE_6 = 1e-9 * np.eye(6)  # keeps the task-space inverses finite at a singular configuration
 _BLOCK_DIAGONAL = np.kron(np.eye(2), np.ones((3, 3)))
-REFRESH_EVERY = 5  # measured: docs/external.md
+# At every substep, as robosuite: compiled (native.py) that costs no more than every 5th did in Python;
+# the Python law alone runs about twice as fast with 5 (docs/external.md has the trade-off).
+REFRESH_EVERY = 1
 
 try:  # numpy's LAPACK kernels without np.linalg's Python wrapper, whose checks cost more than the 7x7 solve
     from numpy.linalg import _umath_linalg as _lapack
@@ -166,11 +169,13 @@ class ArmController:
         self._pair = np.zeros((2, 6, 6))
         self._rot_error = _rotation_error_matrix(np.eye(3))
         self._substep_count = 0
+        self._native_buffers: dict[str, np.ndarray] | None = None
 
     def __getstate__(self) -> dict:
         # The state views are views of this scene's MjData: a copy or a pickle binds its own afresh.
         state = self.__dict__.copy()
         state["_inputs"] = state["_ctrl_view"] = None
+        state["_native_buffers"] = None  # pointed to by the env's ctypes structs, which it rebuilds
         return state
 
     # ---- reading -------------------------------------------------------------------------------------
@@ -265,6 +270,55 @@ class ArmController:
         self._rot_error = _rotation_error_matrix(self.goal[:3, :3])  # the goal holds for the whole step
         if self._inputs is None:
             self._bind_state_views()
+        b = self._native_buffers
+        if b is not None:
+            b["goal_pos"][:] = self.goal[:3, 3]
+            b["rot_error"][:] = self._rot_error
+            b["q_rest"][:] = self.q_rest  # a new episode may set another (ModelFileEnv.start_episode)
+            if self.joint_goal is not None:
+                b["joint_goal"][:] = self.joint_goal
+
+    # ---- the compiled law (native.py) ------------------------------------------------------------------
+    def native_arm(self) -> native.ArmStruct | None:
+        """This arm as osc_native.c's `rocoda_arm` (None for a position-servo arm or one too large): its
+        indices, gains and buffers (copies, which live on this controller); `begin_control_step` fills in
+        the goal and the rest pose."""
+        if not self.torque or not 1 <= self.dof <= native.MAX_DOF:
+            return None
+        m, n = self.scene.model, self.dof
+        b = self._native_buffers = {
+            "qadr": np.array(self.qpos_idx, dtype=np.intc),
+            "dadr": np.array(self.dof_idx, dtype=np.intc),
+            "act": np.array(self.act_idx, dtype=np.intc),
+            "tau_lo": np.array(self._tau_lo, dtype=np.float64),
+            "tau_hi": np.array(self._tau_hi, dtype=np.float64),
+            "gear": np.array(self._gear, dtype=np.float64),
+            "q_rest": np.array(self.q_rest, dtype=np.float64),
+            "goal_pos": np.zeros(3),
+            "rot_error": np.zeros((3, 9)),
+            "joint_goal": np.zeros(n),
+            "law": np.zeros((n, 12 + 3 * n + 1)),
+            "mass": np.zeros((m.nv, m.nv)),
+            "jac": np.zeros((6, m.nv)),
+        }
+        return native.ArmStruct(
+            n=n,
+            site=self.site,
+            refresh=self.refresh_every,
+            joint_mode=0,
+            geared=int(self._geared),
+            kp=OSC_KP,
+            null_kp=OSC_NULL_KP,
+            vel_gain=_VEL_GAIN,
+            null_kd=_NULL_KD,
+            joint_kp=JOINT_KP,
+            **{name: buf.ctypes.data for name, buf in b.items()},
+        )
+
+    def update_native_arm(self, arm: native.ArmStruct) -> None:
+        """The scalars of `arm` that change between control steps (after `begin_control_step`)."""
+        arm.joint_mode = int(self.joint_goal is not None)
+        arm.refresh = self.refresh_every
 
     def _bind_state_views(self) -> None:
         """Views of the state entries the torque law reads at every substep, and of the controls it sets:

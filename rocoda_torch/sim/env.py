@@ -12,6 +12,7 @@ import numpy as np
 
 from ..episodes import ActionSpace, EpisodeMeta
 from ..geometry import matrix_to_quat, pose_matrices
+from . import native
 from .controller import POS_SCALE, ROT_SCALE, ArmController, matrix_from_axis_angle, quat_from_matrix
 from .scene import Scene
 
@@ -66,6 +67,11 @@ class ControlledEnv(ABC):
         self.dims_per_arm = (dofs.pop() + 1) if action_kind == "joint" else 7
         self.pos_scale, self.rot_scale = pos_scale, rot_scale
         self.t = 0
+        # Torque-driven arms: the control step in C where it compiled (native.py), else the Python law.
+        self.native_control = True
+        self._native = None  # the arms' ctypes structs, built on the first step; False: Python
+        # A list here collects each step's controls, one row per physics substep (benchmarks replay them).
+        self.control_log: list[np.ndarray] | None = None
 
     # ---- description ---------------------------------------------------------------------------------
     @property
@@ -112,20 +118,47 @@ class ControlledEnv(ABC):
             else:
                 ctrl.goal = ctrl.eef_pose()
                 ctrl.apply_joints(a[:-1], a[-1])
+        log = None if self.control_log is None else np.empty((self.substeps, m.nu))
         if self._substepped:
             # Torques from the kinematics of the state they act on: step1 (positions, velocities, mass
             # matrix, bias forces), the control law, then step2 (forces and integration).
+            arms = self._native_arms()  # first: the controllers fill its goal buffers as the step begins
             for ctrl in self._substepped:
                 ctrl.begin_control_step()
-            for _ in range(self.substeps):
-                mujoco.mj_step1(m, d)
-                for ctrl in self._substepped:
-                    ctrl.substep()
-                mujoco.mj_step2(m, d)
+            if arms is not None:
+                for ctrl, arm in zip(self._substepped, arms, strict=True):
+                    ctrl.update_native_arm(arm)
+                out = None if log is None else log.ctypes.data
+                step = native.library().rocoda_torque_substeps
+                step(m._address, d._address, arms, len(arms), self.substeps, out)
+            else:
+                for k in range(self.substeps):
+                    mujoco.mj_step1(m, d)
+                    for ctrl in self._substepped:
+                        ctrl.substep()
+                    if log is not None:
+                        log[k] = d.ctrl
+                    mujoco.mj_step2(m, d)
         else:
             mujoco.mj_step(m, d, nstep=self.substeps)
+            if log is not None:
+                log[:] = d.ctrl  # position servos hold one control over the step
+        if log is not None:
+            self.control_log.append(log)
         mujoco.mj_forward(m, d)
         self.t += 1
+
+    def _native_arms(self):
+        """The torque-driven arms as a ctypes array for osc_native.c, or None (the Python law runs)."""
+        if not self.native_control:
+            return None
+        if self._native is None:
+            structs = [c.native_arm() for c in self._substepped] if native.enabled() else [None]
+            if any(s is None for s in structs):
+                self._native = False
+            else:
+                self._native = (native.ArmStruct * len(structs))(*structs)
+        return self._native or None
 
     def get_state(self) -> np.ndarray:
         return self.scene.get_state()
