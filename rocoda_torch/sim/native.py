@@ -76,9 +76,12 @@ def _compile(target: Path) -> str | None:
         return "no C compiler found (set CC or install one, e.g. gcc)"
     if lib is None or not (include / "mujoco" / "mujoco.h").exists():
         return f"the mujoco package at {Path(mujoco.__file__).parent} ships no headers or shared library"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=target.stem + ".", suffix=".tmp", dir=target.parent)
-    os.close(fd)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=target.stem + ".", suffix=".tmp", dir=target.parent)
+        os.close(fd)
+    except OSError as err:
+        return f"cannot write to {target.parent}: {err}"
     cmd = [compiler, "-O2", "-fPIC", "-shared", "-std=c99", f"-I{include}", str(SOURCE), str(lib), "-lm"]
     cmd += ["-o", tmp]
     if sys.platform != "darwin":
