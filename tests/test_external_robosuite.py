@@ -543,6 +543,10 @@ def test_compiled_control_step_computes_robosuites_law(recorded):
         paths[compiled] = np.array([(env.step(a), env.get_state()[1:][qi])[1] for a in actions])
         assert bool(env._native) == compiled
     assert np.abs(paths[True] - paths[False]).max() < 1e-3
+    next(iter(env.controllers.values())).refresh_every = 0
+    env.native_control = True
+    with pytest.raises(ValueError, match="refresh_every must be >= 1"):
+        env.step(actions[0])
 
 
 def test_without_a_compiler_the_python_law_runs_and_says_so(tmp_path):

@@ -130,7 +130,11 @@ class ControlledEnv(ABC):
                     ctrl.update_native_arm(arm)
                 out = None if log is None else log.ctypes.data
                 step = native.library().rocoda_torque_substeps
-                step(m._address, d._address, arms, len(arms), self.substeps, out)
+                if step(m._address, d._address, arms, len(arms), self.substeps, out) != 0:
+                    raise ValueError(
+                        "torque-driven arms: refresh_every must be >= 1 and an arm needs 1 to "
+                        f"{native.MAX_DOF} joints, got {[(a.refresh, a.n) for a in arms]} (refresh, joints)"
+                    )
             else:
                 for k in range(self.substeps):
                     mujoco.mj_step1(m, d)
