@@ -457,6 +457,15 @@ def _robosuite_osc_torques(model, data, ctrl) -> np.ndarray:
     return tau + null + data.qfrc_bias[dof]
 
 
+def _formula_torques_after_step1(env, ctrl, state, action) -> np.ndarray:
+    """robosuite's torques for `action` from `state`, as the first substep's law sees it (after mj_step1)."""
+    env.start_episode(state)
+    ctrl.apply_delta(action)
+    ctrl.begin_control_step()
+    mujoco.mj_step1(env.model, env.scene.data)
+    return _robosuite_osc_torques(env.model, env.scene.data, ctrl)
+
+
 def test_torque_law_is_robosuites_osc_and_its_refresh_interval_trades_little(recorded):
     _, episodes = recorded
     env = make_env(episodes, options=SimOptions(osc_refresh_every=1))
@@ -464,13 +473,8 @@ def test_torque_law_is_robosuites_osc_and_its_refresh_interval_trades_little(rec
     assert ctrl.refresh_every == 1
     ep = episodes[0]
     states, actions = np.asarray(ep.states), np.asarray(ep.actions)
-    m, d = env.model, env.scene.data
     for t in (0, 20, 40):
-        env.start_episode(states[t])
-        ctrl.apply_delta(actions[t])
-        ctrl.begin_control_step()
-        mujoco.mj_step1(m, d)
-        expected = _robosuite_osc_torques(m, d, ctrl)
+        expected = _formula_torques_after_step1(env, ctrl, states[t], actions[t])
         assert np.allclose(ctrl._torques(), expected, rtol=1e-6, atol=1e-6), t
     # Refreshing the law's matrices every 5 substeps (half the Python law's cost) instead of every one
     # (the default): the replayed arm stays within a few mrad of the exact law's over a whole demo.
@@ -508,12 +512,8 @@ def test_compiled_control_step_computes_robosuites_law(recorded):
     ctrl = next(iter(env.controllers.values()))
     m, d = env.model, env.scene.data
     for t in (0, 20, 40):
-        env.start_episode(states[t])
-        ctrl.apply_delta(actions[t])
-        ctrl.begin_control_step()
-        mujoco.mj_step1(m, d)
         lo, hi = m.actuator_ctrlrange[ctrl.act_idx].T  # robosuite clips to the actuators' ranges
-        expected = np.clip(_robosuite_osc_torques(m, d, ctrl), lo, hi)
+        expected = np.clip(_formula_torques_after_step1(env, ctrl, states[t], actions[t]), lo, hi)
         env.start_episode(states[t])
         env.control_log = []
         env.step(actions[t])
