@@ -37,6 +37,8 @@ from _plot import bar_chart, line_chart
 from _report import machine, report, table
 
 from rocoda_torch.eval.config import TrainConfig
+from rocoda_torch.eval.device import resolve_device
+from rocoda_torch.eval.errors import ConfigError
 from rocoda_torch.eval.evaluate import evaluate
 from rocoda_torch.eval.train import train
 from rocoda_torch.sim.tasks import make_task
@@ -679,6 +681,11 @@ def main() -> None:
         args.seeds = "0"
         args.steps = args.steps or 300
         args.rollouts = args.rollouts or 10
+    if not args.report:
+        try:  # before hours of work, not at the first row's training
+            args.device = str(resolve_device(args.device, "--device"))
+        except ConfigError as exc:
+            parser.error(str(exc))
     scratch = tempfile.TemporaryDirectory() if args.quick else None  # --quick measures afresh every time
     if args.work is None:
         args.work = scratch.name if scratch else str(Path.home() / ".cache" / "rocoda_torch" / "paper_runs")

@@ -280,6 +280,37 @@ def test_cli_user_errors_are_one_line_with_status_2(argv, message, capsys):
     assert err.count("\n") == 0 and message in err and err.startswith("rocoda: error:")
 
 
+def test_a_device_string_that_is_no_device_names_the_key(tmp_path):
+    path = tmp_path / "gpu.json"
+    path.write_text(json.dumps({"source": {"task": "pick_place"}, "device": "gpu0"}))
+    with pytest.raises(ConfigError, match=r"gpu\.json: 'device': 'gpu0' is not a torch device"):
+        load_config(path)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_a_gpu_that_is_not_there_is_refused_before_any_work(tmp_path, trained, capsys):
+    # A config written for a GPU reads anywhere; training it on a CPU-only machine stops before the
+    # dataset is built (nothing is written, no run folder) with one line that says why.
+    path = tmp_path / "gpu.json"
+    cfg = small_config(tmp_path, device="cuda", cache_dir=str(tmp_path / "untouched_cache"))
+    path.write_text(json.dumps(cfg.to_dict()))
+    assert load_config(path).device == "cuda"
+    status = main(["train", str(path), "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert status == 2 and err.count("\n") == 0
+    assert f"{path}: 'device': device 'cuda' cannot be used" in err and "use 'cpu'" in err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "untouched_cache").exists()
+    # The flag overrides the config, and is named when it is the one at fault.
+    status = main(["train", str(path), "--out", str(tmp_path / "run"), "--device", "cuda:3", "--quiet"])
+    assert status == 2 and "--device: device 'cuda:3' cannot be used" in capsys.readouterr().err
+    run, _ = trained
+    ckpt = run / "checkpoints" / "step_0000040.pt"
+    before = sorted(p.name for p in run.iterdir())
+    assert main(["eval", str(ckpt), "--device", "cuda", "--rollouts", "1", "--quiet"]) == 2
+    assert "--device: device 'cuda' cannot be used" in capsys.readouterr().err
+    assert sorted(p.name for p in run.iterdir()) == before
+
+
 def test_an_ood_variant_of_a_task_without_it_is_a_one_line_error(tmp_path, capsys, trained):
     run, _ = trained
     ckpt = load_checkpoint(run / "checkpoints" / "step_0000040.pt")

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import transforms as T
+from .device import parse_device
 from .errors import ConfigError
 
 TRANSFORMS = {
@@ -129,6 +130,7 @@ class TrainConfig:
                     f"{w}: pipeline[{i}] must be {{'name': <one of {sorted(TRANSFORMS)}>, ...}}, "
                     f"got {entry!r}"
                 )
+        parse_device(self.device, f"{w}: 'device'")
         from .registry import POLICIES
 
         if not isinstance(self.policy, dict) or self.policy.get("name") not in POLICIES:

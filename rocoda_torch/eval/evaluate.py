@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from .config import TrainConfig, build_transform
+from .device import resolve_device
 from .rollout import RolloutResults, run_rollouts, variant_configs
 from .train import CheckpointError, load_checkpoint, policy_from_checkpoint
 
@@ -54,6 +55,7 @@ def evaluate(
 ) -> dict[str, Any]:
     """Run `rollouts` episodes; write `eval_<variant>_seed<seed>.json`, a strip of the first rollout's
     frames (`.png`) and its GIF beside the checkpoint (or in `out_dir`); return the summary."""
+    device = resolve_device(device, "--device")
     ckpt = load_checkpoint(checkpoint, map_location=device)
     info = ckpt["data"]
     if not info.get("task"):

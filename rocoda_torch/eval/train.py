@@ -28,6 +28,7 @@ from ..datasets import AugmentedDemoDataset
 from ..datasets.cache import default_root
 from ..io.robomimic import write_robomimic
 from .config import TrainConfig, build_pipeline
+from .device import resolve_device
 from .errors import CheckpointError, ConfigError
 from .policy import Policy
 from .registry import POLICIES
@@ -225,6 +226,8 @@ def train(
 ) -> dict[str, Any]:
     """Train `cfg` into `out_dir`, resuming from its last checkpoint; returns the run's summary.
     `stop_after` ends the call after that many steps of this call (for tests of resumption)."""
+    # Before any work: a GPU that is not there should not wait for the dataset to be built.
+    device = resolve_device(device or cfg.device, "--device" if device else f"{cfg.where}: 'device'")
     run = Path(out_dir)
     if run.exists() and not run.is_dir():
         raise ConfigError(f"--out {str(run)!r} is an existing file, not a run folder")
@@ -237,8 +240,6 @@ def train(
         tmp = config_path.with_name(f".config.json.partial-{os.getpid()}")
         tmp.write_text(mine)
         os.replace(tmp, config_path)
-    device = torch.device(device or cfg.device)
-
     dataset = build_dataset(cfg, progress=progress)
     info = data_info(cfg, dataset)
     # The caller's RNG state is restored afterwards (CPU, and the GPU trained on).
