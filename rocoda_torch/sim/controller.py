@@ -42,6 +42,18 @@ _NULL_KD = 2.0 * math.sqrt(OSC_NULL_KP)
 JOINT_KP = 100.0  # joint-space PD of torque-driven arms given joint targets
 _RIDGE_6 = 1e-9 * np.eye(6)  # keeps the task-space inverses finite at a singular configuration
 _BLOCK_DIAGONAL = np.kron(np.eye(2), np.ones((3, 3)))
+_EYE_3, _EYE_4 = np.eye(3), np.eye(4)  # copied, not rebuilt: np.eye costs more than the step's arithmetic
+
+
+def _clip(x: np.ndarray, lo, hi) -> np.ndarray:
+    # np.clip's result, without its Python wrappers (these run several times a control step).
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+def _clip_scalar(x: float, lo: float, hi: float) -> float:
+    return min(max(float(x), lo), hi)
+
+
 # At every substep, as robosuite: compiled (native.py) that costs no more than every 5th did in Python;
 # the Python law alone runs about twice as fast with 5 (docs/external.md has the trade-off).
 REFRESH_EVERY = 1
@@ -92,9 +104,9 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
 
 def matrix_from_axis_angle(rotvec: np.ndarray) -> np.ndarray:
     rotvec = np.asarray(rotvec, dtype=np.float64)
-    angle = float(np.linalg.norm(rotvec))
+    angle = math.sqrt(rotvec @ rotvec)
     if angle < 1e-12:
-        return np.eye(3)
+        return _EYE_3.copy()
     q = np.empty(4)
     mujoco.mju_axisAngle2Quat(q, rotvec / angle, angle)
     return matrix_from_quat(q)
@@ -191,7 +203,7 @@ class ArmController:
 
     def eef_pose(self, data: mujoco.MjData | None = None) -> np.ndarray:
         d = self.scene.data if data is None else data
-        T = np.eye(4)
+        T = _EYE_4.copy()
         T[:3, :3] = d.site_xmat[self.site].reshape(3, 3)
         T[:3, 3] = d.site_xpos[self.site]
         return T
@@ -199,9 +211,9 @@ class ArmController:
     # ---- commands ------------------------------------------------------------------------------------
     def delta_to_goal(self, action: np.ndarray) -> np.ndarray:
         """The pose a delta action asks for, relative to the current end-effector pose."""
-        a = np.clip(np.asarray(action[:6], dtype=np.float64), -1.0, 1.0)
+        a = _clip(np.asarray(action[:6], dtype=np.float64), -1.0, 1.0)
         current = self.eef_pose()
-        goal = np.eye(4)
+        goal = _EYE_4.copy()
         goal[:3, 3] = current[:3, 3] + a[:3] * self.pos_scale
         goal[:3, :3] = matrix_from_axis_angle(a[3:6] * self.rot_scale) @ current[:3, :3]
         return goal
@@ -211,7 +223,7 @@ class ArmController:
         current = self.eef_pose()
         dpos = (goal[:3, 3] - current[:3, 3]) / self.pos_scale
         drot = axis_angle_between(current[:3, :3], goal[:3, :3]) / self.rot_scale
-        return np.clip(np.concatenate((dpos, drot)), -1.0, 1.0)
+        return _clip(np.concatenate((dpos, drot)), -1.0, 1.0)
 
     def apply_delta(self, action: np.ndarray) -> None:
         self.apply_pose(self.delta_to_goal(action), gripper=float(action[6]))
@@ -230,7 +242,7 @@ class ArmController:
         self.apply_joints(q_des, gripper)
 
     def apply_joints(self, q_des: np.ndarray, gripper: float) -> None:
-        q_des = np.clip(np.asarray(q_des, dtype=np.float64), self.lo, self.hi)
+        q_des = _clip(np.asarray(q_des, dtype=np.float64), self.lo, self.hi)
         if self.torque:
             self.joint_goal = q_des
         else:
@@ -246,13 +258,14 @@ class ArmController:
             self.scene.data.ctrl[self.act_idx] = np.clip(self.joint_positions(), self.lo, self.hi)
 
     def _set_gripper(self, gripper: float) -> None:
-        self.gripper_goal = float(np.clip(gripper, -1.0, 1.0))
+        self.gripper_goal = _clip_scalar(gripper, -1.0, 1.0)
         speed = self.spec.gripper_speed
         if speed is None:
             self.gripper_now = self.gripper_goal
         else:
             # As robosuite's grippers: each control step the command walks towards the sign of the action.
-            self.gripper_now = float(np.clip(self.gripper_now + speed * np.sign(self.gripper_goal), -1, 1))
+            step = speed * np.sign(self.gripper_goal)
+            self.gripper_now = _clip_scalar(self.gripper_now + step, -1.0, 1.0)
         self.scene.data.ctrl[self.grip_act_idx] = self.spec.gripper_command(self.gripper_now)
 
     def sync_gripper(self) -> None:
@@ -261,7 +274,7 @@ class ArmController:
         span = hi - lo
         if len(span) and np.all(np.abs(span) > 0):
             s = float(np.mean((self.scene.data.ctrl[self.grip_act_idx] - lo) / span))
-            self.gripper_now = float(np.clip(2.0 * s - 1.0, -1.0, 1.0))
+            self.gripper_now = _clip_scalar(2.0 * s - 1.0, -1.0, 1.0)
 
     def begin_control_step(self) -> None:
         """Start a control step's substeps: the torque law's matrices are taken afresh from this state."""
@@ -425,15 +438,16 @@ class ArmController:
     def _ik_step(self, data: mujoco.MjData, q: np.ndarray, goal: np.ndarray) -> np.ndarray:
         m = self.scene.model
         mujoco.mj_jacSite(m, data, self._jacp, self._jacr, self.site)
-        J = np.vstack((self._jacp[:, self.dof_idx], self._jacr[:, self.dof_idx]))
+        J = np.empty((6, self.dof))
+        J[:3], J[3:] = self._jacp[:, self._v], self._jacr[:, self._v]
         current = self.eef_pose(data)
-        err = np.concatenate(
-            (goal[:3, 3] - current[:3, 3], axis_angle_between(current[:3, :3], goal[:3, :3]))
-        )
-        J_pinv = J.T @ np.linalg.inv(J @ J.T + _DAMPING_6)
+        err = np.empty(6)
+        err[:3] = goal[:3, 3] - current[:3, 3]
+        err[3:] = axis_angle_between(current[:3, :3], goal[:3, :3])
+        J_pinv = J.T @ _inv(J @ J.T + _DAMPING_6)
         dq = J_pinv @ err
         dq += (self._eye - J_pinv @ J) @ (NULL_GAIN * (self.q_rest - q))
-        return np.clip(q + dq, self.lo, self.hi)
+        return _clip(q + dq, self.lo, self.hi)
 
     def solve_ik(self, goal: np.ndarray, q_init: np.ndarray, *, iterations: int = ABS_IK_ITERS) -> np.ndarray:
         """Joint positions reaching `goal`, iterating on a scratch copy of the model (state untouched)."""

@@ -70,7 +70,7 @@ class Scene:
             self._id(mujoco.mjtObj.mjOBJ_BODY, name)
         self.geom_entity = self._geom_entities()
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
-        self._geom_cache: dict[tuple[str, str], np.ndarray] = {}
+        self._geom_cache: dict[tuple, np.ndarray] = {}
         self._camera_names: tuple[str, ...] | None = None
         self.shadows = False
         # Which geom and site groups are drawn; recorded scenes set their framework's choice (robosuite
@@ -304,12 +304,14 @@ class Scene:
         return np.column_stack((ent, -d.contact.dist[:n]))
 
     def in_contact(self, a: str, b: str) -> bool:
-        ia, ib = self._entity_index[a], self._entity_index[b]
-        pairs = self.contact_pairs()
-        if len(pairs) == 0:
+        d = self.data
+        n = d.ncon
+        if n == 0:
             return False
-        e1, e2 = pairs[:, 0], pairs[:, 1]
-        return bool(np.any(((e1 == ia) & (e2 == ib)) | ((e1 == ib) & (e2 == ia))))
+        ia, ib = self._entity_index[a], self._entity_index[b]
+        ent = self.geom_entity[d.contact.geom[:n]]
+        e1, e2 = ent[:, 0], ent[:, 1]
+        return bool((((e1 == ia) & (e2 == ib)) | ((e1 == ib) & (e2 == ia))).any())
 
     def geoms_in_contact(self, geom_a, geom_b) -> bool:
         """Whether any geom of one collection touches any of the other (last forward pass)."""
@@ -318,13 +320,21 @@ class Scene:
         if n == 0:
             return False
         g = d.contact.geom[:n]
-        # Membership masks over the model's geoms: far cheaper than np.isin for a few dozen geoms.
-        mask_a = np.zeros(self.model.ngeom, dtype=bool)
-        mask_b = np.zeros(self.model.ngeom, dtype=bool)
-        mask_a[np.fromiter(geom_a, dtype=np.int64) if not isinstance(geom_a, np.ndarray) else geom_a] = True
-        mask_b[np.fromiter(geom_b, dtype=np.int64) if not isinstance(geom_b, np.ndarray) else geom_b] = True
-        in_a, in_b = mask_a[g], mask_b[g]
-        return bool(np.any((in_a[:, 0] & in_b[:, 1]) | (in_b[:, 0] & in_a[:, 1])))
+        in_a, in_b = self._geom_mask(geom_a)[g], self._geom_mask(geom_b)[g]
+        return bool(((in_a[:, 0] & in_b[:, 1]) | (in_b[:, 0] & in_a[:, 1])).any())
+
+    def _geom_mask(self, geoms) -> np.ndarray:
+        """Membership mask over the model's geoms (far cheaper than np.isin for a few dozen geoms), kept
+        per collection: the predicates ask about the same few collections at every control step."""
+        ids = geoms if isinstance(geoms, np.ndarray) else np.fromiter(geoms, dtype=np.int64)
+        key = ("mask", ids.dtype.str, ids.tobytes())
+        mask = self._geom_cache.get(key)
+        if mask is None:
+            mask = np.zeros(self.model.ngeom, dtype=bool)
+            mask[ids] = True
+            if len(self._geom_cache) < 4096:  # bounded, whatever collections a caller makes up
+                self._geom_cache[key] = mask
+        return mask
 
     def entity_geoms(self, name: str) -> np.ndarray:
         """Geom ids of an entity (cached: the model's structure does not change)."""

@@ -79,7 +79,7 @@ def lifted(scene: Scene, obj: str, rest_height: float, lift: float = LIFT) -> bo
 
 def grasped(scene: Scene, arm: str, obj: str, rest_height: float, lift: float = LIFT) -> bool:
     """Both fingers touch `obj` and it is off the table (MimicGen's grasp signal)."""
-    return fingers_on(scene, arm, obj) and lifted(scene, obj, rest_height, lift)
+    return lifted(scene, obj, rest_height, lift) and fingers_on(scene, arm, obj)  # the cheap test first
 
 
 def released(scene: Scene, arm: str, obj: str) -> bool:
