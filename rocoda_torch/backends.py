@@ -19,9 +19,11 @@ import hashlib
 import json
 import os
 import pickle
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -83,22 +85,34 @@ class LocalPool(Backend):
     batch_per_worker: int = 4
 
     def run_jobs(self, init, work, jobs, *, key, stop=None, progress=None, release=None):
-        fn, args = init
         out: list[Any] = []
-        with ProcessPoolExecutor(
-            self.workers,
-            mp_context=get_context("spawn"),
-            initializer=_pool_worker_init,
-            initargs=(os.getpid(), fn, args),
-        ) as pool:
-            batch = self.batch_per_worker * self.workers if stop is not None else max(1, len(jobs))
-            for start in range(0, len(jobs), batch):
-                if stop is not None and stop(out):
-                    break
-                for result in pool.map(work, jobs[start : start + batch], chunksize=1):
-                    out.append(result)
-                    if progress:
-                        progress(result)
+        # The initialiser's arguments (the source episodes: megabytes) go to the workers through a file.
+        # Passed as initargs, they are written down each worker's start-up pipe, and a worker that dies
+        # before reading them all leaves this process blocked on that write for ever, no error raised.
+        with tempfile.TemporaryDirectory(prefix="rocoda-pool-") as folder:
+            init_file = Path(folder) / "init.pkl"
+            with open(init_file, "wb") as f:
+                pickle.dump(init, f, protocol=pickle.HIGHEST_PROTOCOL)
+            try:
+                with ProcessPoolExecutor(
+                    self.workers,
+                    mp_context=get_context("spawn"),
+                    initializer=_pool_worker_init,
+                    initargs=(os.getpid(), str(init_file)),
+                ) as pool:
+                    batch = self.batch_per_worker * self.workers if stop is not None else max(1, len(jobs))
+                    for start in range(0, len(jobs), batch):
+                        if stop is not None and stop(out):
+                            break
+                        for result in pool.map(work, jobs[start : start + batch], chunksize=1):
+                            out.append(result)
+                            if progress:
+                                progress(result)
+            except BrokenProcessPool as exc:
+                raise RuntimeError(
+                    f"rocoda: a worker of the local pool of {self.workers} processes died ({exc}): it was "
+                    f"killed, or it failed as it started and what it printed above says why"
+                ) from exc
         return out
 
     def describe(self) -> str:
@@ -109,7 +123,7 @@ class LocalPool(Backend):
 PARENT_CHECK_S = 0.5
 
 
-def _pool_worker_init(parent: int, fn: Callable[..., None], args: tuple) -> None:
+def _pool_worker_init(parent: int, init_file: str) -> None:
     """A pool worker's start: a watch on its parent, then the stage's initialiser. A spawned worker holds
     both ends of the pool's job queue, so when the parent is killed (SIGKILL, the OOM killer) it waits on
     that queue forever, a simulator and renderer held; the watch ends it once it has been orphaned."""
@@ -121,6 +135,8 @@ def _pool_worker_init(parent: int, fn: Callable[..., None], args: tuple) -> None
         os._exit(1)
 
     threading.Thread(target=watch, name="rocoda-parent-watch", daemon=True).start()
+    with open(init_file, "rb") as f:
+        fn, args = pickle.load(f)  # written by this worker's parent, a moment ago
     fn(*args)
 
 

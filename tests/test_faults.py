@@ -208,3 +208,35 @@ def test_a_killed_driver_leaves_no_pool_worker_behind(tmp_path):
     for w in left:  # do not leave them running if the check fails
         subprocess.run(["kill", "-9", str(w)], check=False)
     assert left == [], f"pool workers {left} outlived their killed driver"
+
+
+UNGUARDED = textwrap.dedent(
+    """
+    # A user's script with no `if __name__ == "__main__":`: each spawned build worker runs it again.
+    import sys
+    from rocoda_torch.datasets import AugmentedDemoDataset
+    from rocoda_torch.transforms import SE3Retarget
+    AugmentedDemoDataset(sys.argv[1], [SE3Retarget(4)], cameras=[], cache_dir=sys.argv[2],
+                         num_build_workers=2, progress=False)
+    print("built")
+    """
+)
+
+
+def test_a_script_without_a_main_guard_fails_with_the_fix_instead_of_hanging(source, tmp_path):
+    # Before, each worker waited for the build lock its parent held while the parent waited for the
+    # workers: the run hung with nothing on screen but "waiting for process <parent>".
+    script = tmp_path / "unguarded.py"
+    script.write_text(UNGUARDED)
+    try:
+        out = subprocess.run(
+            [sys.executable, str(script), str(source), str(tmp_path / "cache")],
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("a build from a script without a main guard hung")
+    assert out.returncode != 0 and "built" not in out.stdout
+    assert 'Put the script\'s code under `if __name__ == "__main__":`' in out.stderr
+    assert not list((tmp_path / "cache").glob("*/stage_0.json"))  # nothing that looks complete

@@ -76,6 +76,14 @@ class EpisodeCache:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+                if holder == f"process {os.getppid()}" and _spawned_by_multiprocessing():
+                    # Waiting would never end: the parent waits for this process, which it started.
+                    raise RuntimeError(
+                        f"rocoda: process {os.getpid()}, a worker that process {os.getppid()} started, is "
+                        f"building the dataset its parent is building ({self.dir}): the script that builds "
+                        f"it runs again in every spawned worker. Put the script's code under "
+                        f'`if __name__ == "__main__":`.'
+                    ) from None
                 if announce:
                     print(
                         f"rocoda: waiting for {holder} to finish building the same cache ({self.dir})",
@@ -231,6 +239,13 @@ class EpisodeCache:
 
 class CacheWriteError(OSError):
     """The cache could not be written (a full disk); the message says where and what to do."""
+
+
+def _spawned_by_multiprocessing() -> bool:
+    # A spawned process runs its parent's main script again, as a module `__mp_main__` that is not (yet)
+    # `__main__`; everywhere else multiprocessing keeps the two names on one module.
+    mp_main = sys.modules.get("__mp_main__")
+    return mp_main is not None and mp_main is not sys.modules.get("__main__")
 
 
 def _no_space(exc: OSError) -> bool:
