@@ -14,8 +14,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import argparse
 from collections import Counter
+
+from _file_reports import report_files
 
 from rocoda_torch.io import read_robomimic
 from rocoda_torch.transforms import CausalResample
@@ -46,12 +47,7 @@ def report(path: str) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("files", nargs="+", metavar="FILE")
-    for path in parser.parse_args().files:
-        print(report(path), flush=True)
+    report_files(__doc__, report)
 
 
 if __name__ == "__main__":

@@ -10,10 +10,10 @@ episodes' provenance names their segments and sources. Nothing is written.
 
 from __future__ import annotations
 
-import argparse
 from collections import Counter, defaultdict
 
 import numpy as np
+from _file_reports import report_files
 
 from rocoda_torch.io import read_robomimic
 
@@ -64,12 +64,7 @@ def report(path: str) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("files", nargs="+", metavar="FILE")
-    for path in parser.parse_args().files:
-        print(report(path), flush=True)
+    report_files(__doc__, report)
 
 
 if __name__ == "__main__":
