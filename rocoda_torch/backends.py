@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import pickle
+import shutil
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -89,7 +90,8 @@ class LocalPool(Backend):
         # The initialiser's arguments (the source episodes: megabytes) go to the workers through a file.
         # Passed as initargs, they are written down each worker's start-up pipe, and a worker that dies
         # before reading them all leaves this process blocked on that write for ever, no error raised.
-        with tempfile.TemporaryDirectory(prefix="rocoda-pool-") as folder:
+        _sweep_stale_pool_folders(Path(tempfile.gettempdir()))
+        with tempfile.TemporaryDirectory(prefix=f"{POOL_FOLDER_PREFIX}{os.getpid()}-") as folder:
             init_file = Path(folder) / "init.pkl"
             with open(init_file, "wb") as f:
                 pickle.dump(init, f, protocol=pickle.HIGHEST_PROTOCOL)
@@ -117,6 +119,39 @@ class LocalPool(Backend):
 
     def describe(self) -> str:
         return f"local pool of {self.workers} processes"
+
+
+# A pool's init file lives in `<temp>/rocoda-pool-<pid of the pool's process>-<random>/`.
+POOL_FOLDER_PREFIX = "rocoda-pool-"
+# A folder is swept only once it is this old: a pool in another PID namespace sharing the temp folder may
+# look dead from here, and its workers read the file within seconds of the pool's start.
+STALE_POOL_FOLDER_S = 600.0
+
+
+def _sweep_stale_pool_folders(root: Path) -> None:
+    """Removes the init folders of pools whose process is gone. A pool killed with SIGKILL cannot remove
+    its own, and each holds a pickled copy of the source episodes (megabytes)."""
+    now = time.time()
+    for folder in root.glob(f"{POOL_FOLDER_PREFIX}*-*"):
+        pid = folder.name[len(POOL_FOLDER_PREFIX) :].split("-", 1)[0]
+        if not pid.isdigit() or _process_exists(int(pid)):
+            continue
+        try:
+            if now - folder.stat().st_mtime < STALE_POOL_FOLDER_S:
+                continue
+        except FileNotFoundError:
+            continue  # another pool swept it first
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
 
 
 # How often a pool worker checks that the process that started it is alive.

@@ -4,6 +4,7 @@ a full disk. Each build runs in its own real process."""
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import shutil
 import signal
@@ -174,6 +175,21 @@ POOL_SCRIPT = textwrap.dedent(
     """
 )
 
+QUICK_POOL_SCRIPT = textwrap.dedent(
+    """
+    from rocoda_torch.backends import LocalPool
+
+    def init():
+        pass
+
+    def work(job):
+        return job * 2
+
+    if __name__ == "__main__":
+        assert LocalPool(workers=2).run_jobs((init, ()), work, [0, 1, 2], key="quick") == [0, 2, 4]
+    """
+)
+
 
 def _alive(pid: int) -> bool:
     """Running, as opposed to gone or a zombie nobody reaped yet."""
@@ -184,14 +200,17 @@ def _alive(pid: int) -> bool:
     return "\nState:\tZ" not in status
 
 
-def test_a_killed_driver_leaves_no_pool_worker_behind(tmp_path):
+def test_a_killed_driver_leaves_no_pool_worker_behind_and_the_next_pool_sweeps_its_files(tmp_path):
     """SIGKILL the process that runs a local pool mid-job: its spawned workers (each holding a simulator
-    in real runs) must not live on as orphans."""
+    in real runs) must not live on as orphans, and the next pool removes the init folder it left."""
     script = tmp_path / "pool_driver.py"
     script.write_text(POOL_SCRIPT)
     folder = tmp_path / "pids"
     folder.mkdir()
-    driver = subprocess.Popen([sys.executable, str(script), str(folder)])
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    env = {**os.environ, "TMPDIR": str(temp)}
+    driver = subprocess.Popen([sys.executable, str(script), str(folder)], env=env)
     try:
         deadline = time.monotonic() + 120
         while len(list(folder.iterdir())) < 2 and time.monotonic() < deadline:
@@ -208,6 +227,22 @@ def test_a_killed_driver_leaves_no_pool_worker_behind(tmp_path):
     for w in left:  # do not leave them running if the check fails
         subprocess.run(["kill", "-9", str(w)], check=False)
     assert left == [], f"pool workers {left} outlived their killed driver"
+
+    # SIGKILL let the driver remove nothing: its init folder (a pickled copy of the init payload) is left.
+    leftover = list(temp.glob(f"rocoda-pool-{driver.pid}-*"))
+    assert len(leftover) == 1 and (leftover[0] / "init.pkl").is_file()
+    # A folder of a process that is still alive (this one) and a recent one of a dead process stay.
+    live = temp / f"rocoda-pool-{os.getpid()}-live"
+    recent = temp / f"rocoda-pool-{driver.pid}-recent"
+    live.mkdir()
+    recent.mkdir()
+    an_hour_ago = time.time() - 3600
+    for old in (leftover[0], live):
+        os.utime(old, (an_hour_ago, an_hour_ago))
+    quick = tmp_path / "quick_pool.py"
+    quick.write_text(QUICK_POOL_SCRIPT)
+    subprocess.run([sys.executable, str(quick)], env=env, check=True, timeout=120)
+    assert sorted(p.name for p in temp.iterdir()) == sorted([live.name, recent.name])
 
 
 UNGUARDED = textwrap.dedent(
