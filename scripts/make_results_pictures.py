@@ -1,6 +1,8 @@
 """The rollout pictures of docs/results.md: for each table in the results store, the first rollout of the
-first seed of every row on the table's latest profile (the strip `rocoda eval` saved beside the run),
-labelled with the row's success rate and its subtasks. Writes docs/images/paper_rollouts_<table>.png.
+lowest seed at which every row's strip is on this machine, on the table's latest profile (the strip
+`rocoda eval` saved beside the run), labelled with the row's seed, success rate and subtasks; with no such
+seed, each row's lowest seed whose strip is here (the labels say which).
+Writes docs/images/paper_rollouts_<table>.png.
 Needs the run folders the records point at (on the machine that ran them): a table with a row whose strip
 is missing keeps its picture as it is (a fresh machine must not replace the committed pictures with
 partial ones), unless `--partial` is given."""
@@ -33,14 +35,26 @@ def main() -> None:
     for table, recs in tables.items():
         latest = recs[-1]["profile_digest"]  # as the report: a table's latest profile only
         recs = sorted((r for r in recs if r["profile_digest"] == latest), key=lambda r: r["seed"])
+        names = {r["row"] for r in recs}
+        with_strip = [r for r in recs if _strip(r).is_file()]
+        if len(with_strip) < len(recs):
+            print(
+                f"{table}: {len(recs) - len(with_strip)} of {len(recs)} records have no strip here "
+                "(low-dim runs record none; the others are in the run folders of the machine that ran them)",
+                file=sys.stderr,
+            )
+        complete = [
+            s
+            for s in sorted({r["seed"] for r in recs})
+            if {r["row"] for r in with_strip if r["seed"] == s} == names
+        ]
+        if complete:  # one seed for every row, so the rows compare like with like
+            with_strip = [r for r in with_strip if r["seed"] == complete[0]]
         rows, seen = [], set()
-        for r in recs:
+        for r in with_strip:
             if r["row"] in seen:
                 continue
-            strip = Path(r["run_dir"]) / f"eval_in_distribution_seed{1000 + r['seed']}.png"
-            if not strip.is_file():
-                print(f"skipping {table}/{r['row']}: no {strip} (low-dim runs record none)", file=sys.stderr)
-                continue
+            strip = _strip(r)
             seen.add(r["row"])
             ev = r["eval"]["in_distribution"]
             signals = ", ".join(f"{k} {100 * v:.0f}%" for k, v in ev["signal_rates"].items())
@@ -58,6 +72,11 @@ def main() -> None:
         Image.fromarray(np.concatenate(rows, axis=0)).save(tmp)
         os.replace(tmp, out)
         print(out)
+
+
+def _strip(record: dict) -> Path:
+    """The first in-distribution rollout's strip that `rocoda eval` saved beside the run."""
+    return Path(record["run_dir"]) / f"eval_in_distribution_seed{1000 + record['seed']}.png"
 
 
 if __name__ == "__main__":
