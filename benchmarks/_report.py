@@ -22,12 +22,22 @@ def pin_to_one_core() -> str:
 def machine() -> str:
     cpu = platform.processor() or "unknown CPU"
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+        info = Path("/proc/cpuinfo").read_text().splitlines()
     except OSError:
-        pass
+        info = []
+    fields = dict(line.split(":", 1) for line in info if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}  # the last core's, as every core is alike here
+    cpu = fields.get("model name", cpu)
+    # Hosts named alike ("AMD EPYC") differ: the same training row ran 2.5 times slower on one of them
+    # than on another here, so the record names the widest vector unit and the clock, which torch's
+    # kernels depend on.
+    flags = set(fields.get("flags", "").split())
+    vector = next((f for f in ("avx512f", "avx2", "avx") if f in flags), None)
+    if vector or "cpu MHz" in fields:
+        extra = [vector.replace("avx512f", "avx512") if vector else "no avx"]
+        if "cpu MHz" in fields:
+            extra.append(f"{float(fields['cpu MHz']) / 1000:.1f} GHz")
+        cpu = f"{cpu} ({', '.join(extra)})"
     import mujoco
 
     gl = os.environ.get("MUJOCO_GL", "default")
