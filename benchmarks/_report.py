@@ -56,14 +56,17 @@ def table(header: list[str], rows: list[list[object]]) -> str:
 
 
 def report(script: str, title: str, body: str, results: dict[str, float], quick: bool) -> None:
-    """Print the table, write it to docs/benchmarks/<script>.md, end with RESULT lines."""
+    """Print the table, write it to docs/benchmarks/<script>.md (a quick run to <script>.quick.md, which
+    git ignores: checking a change must not replace the full measurement the docs cite), end with RESULT
+    lines."""
     mode = "quick run (--quick)" if quick else "full run"
-    rerun = f"Regenerate with `python benchmarks/{script}.py`."
+    rerun = f"Regenerate with `python benchmarks/{script}.py{' --quick' if quick else ''}`."
     text = f"# {title}\n\nMeasured on: {machine()}; {mode}.\n{rerun}\n\n{body}\n"
     print(text)
     DOCS.mkdir(parents=True, exist_ok=True)
-    tmp = DOCS / f".{script}.md.partial"
+    out = DOCS / f"{script}{'.quick' if quick else ''}.md"
+    tmp = DOCS / f".{out.name}.partial"
     tmp.write_text(text)
-    os.replace(tmp, DOCS / f"{script}.md")
+    os.replace(tmp, out)
     for name, value in results.items():
         print(f"RESULT {name}={value:.4g}")
