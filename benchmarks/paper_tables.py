@@ -27,6 +27,7 @@ import datetime
 import hashlib
 import json
 import math
+import re
 import sys
 import tempfile
 import time
@@ -565,10 +566,27 @@ def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str,
             )
             + f"{prof['rollouts']} rollouts per (row, seed)"
             + ". Success: task success at any step of the horizon; the last checkpoint.\n\n"
+            + _machines_line(recs)
             + table(header, rows)
         )
         charts[name] = _chart_bars(success, reached)
     return "\n\n".join(parts), charts
+
+
+def _machines_line(recs: list[dict]) -> str:
+    """Where the table's records were made (the report's own "Measured on" names only the machine that
+    wrote it); train and eval minutes compare only between records of one machine."""
+    days: dict[str, list[str]] = {}
+    for r in recs:
+        where, _, day = r.get("machine", "unknown machine").rpartition(", ")
+        if not re.fullmatch(r"\d{4}-\d{2}-\d{2}", day):  # a machine line without a date
+            where, day = r.get("machine", "unknown machine"), "undated"
+        days.setdefault(where, []).append(day)
+    listed = "; ".join(
+        f"{where} ({len(d)} record{'s' if len(d) > 1 else ''}, {', '.join(sorted(set(d)))})"
+        for where, d in days.items()
+    )
+    return f"Trained and evaluated on: {listed}.\n\n"
 
 
 def _chart_bars(success: list[tuple[str, float]], reached: dict[str, dict[str, float]]) -> list:
