@@ -493,14 +493,15 @@ def mean_std(values: list[float]) -> str:
     return text + (f" ± {np.std(pct):.1f}" if len(pct) > 1 else "") + f" (n={len(pct)})"
 
 
-def report_tables(records: list[dict], profile_digest: str | None) -> tuple[str, dict]:
-    """Markdown of every table that has records, and the chart groups."""
+def report_tables(records: list[dict], profile_digests: set[str] | None) -> tuple[str, dict]:
+    """Markdown of every table that has records (only those of `profile_digests` where given), and the
+    chart groups."""
     parts, charts = [], {}
     for name, spec in TABLES.items():
         recs = [
             r
             for r in records
-            if r["table"] == name and (profile_digest is None or r["profile_digest"] == profile_digest)
+            if r["table"] == name and (profile_digests is None or r["profile_digest"] in profile_digests)
         ]
         if not recs:
             continue
@@ -709,6 +710,8 @@ def main() -> None:
         args.work = scratch.name if scratch else str(Path.home() / ".cache" / "rocoda_torch" / "paper_runs")
     store = Path(args.store) if args.store else (Path(scratch.name) / "quick.jsonl" if scratch else STORE)
     profile = profile_of(args)
+    # A table's records carry its own profile's digest (the shared profile with the table's settings).
+    run_digests = {digest(table_profile(name, profile, args)) for name in args.table or ["main"]}
     if not args.report:
         for name in args.table or ["main"]:
             rows = [r for r in args.rows.split(",") if r] or list(TABLES[name]["rows"])
@@ -729,10 +732,11 @@ def main() -> None:
                         flush=True,
                     )
     records = read_store(store)
-    body, charts = report_tables(records, digest(profile) if args.quick else None)
+    body, charts = report_tables(records, run_digests if args.quick else None)
     results = {}
-    if args.quick and records:
-        last = [r for r in records if r["profile_digest"] == digest(profile)][-1]
+    ran = [r for r in records if r["profile_digest"] in run_digests]
+    if args.quick and ran:
+        last = ran[-1]
         results = {
             "train_steps_per_s": last["train"]["train_steps_per_s"],
             "rollout_steps_per_s": last["eval"]["in_distribution"]["rollout_steps_per_s"],
