@@ -175,6 +175,30 @@ def test_rollouts_score_a_policy_that_does_nothing_as_failing_at_the_horizon():
     assert results.signals == {"grasp": [False, False], "place": [False, False]}
 
 
+def test_on_step_sees_every_step_of_every_rollout_and_changes_nothing():
+    policy = StillPolicy(obs_keys=["robot0_eef_pos"], obs_dims={"robot0_eef_pos": 3}, action_dim=7, chunk=4)
+    seen: list[tuple[int, int, float]] = []
+
+    def watch(rollout, t, env):
+        seen.append((rollout, t, float(env.scene.object_pose_matrix(env.task.objects[0])[0, 3])))
+
+    kwargs = {
+        "task": "pick_place",
+        "task_config": {},
+        "action_kind": "delta_eef",
+        "image_size": (64, 64),
+        "horizon": 12,
+    }
+    watched = run_rollouts(policy, num_rollouts=3, batch=2, on_step=watch, **kwargs)
+    plain = run_rollouts(policy, num_rollouts=3, batch=2, **kwargs)
+    assert sorted((r, t) for r, t, _ in seen) == [(r, t) for r in range(3) for t in range(12)]
+    assert watched.env_steps == len(seen) == 36
+    assert watched.signals == plain.signals and watched.steps == plain.steps
+    # each rollout starts from its own scene: the target's x differs between rollouts at their first step
+    firsts = {r: x for r, t, x in seen if t == 0}
+    assert len({round(x, 6) for x in firsts.values()}) == 3
+
+
 def test_rollout_scenes_are_not_the_training_scenes():
     """Rollouts draw initial scenes on their own stream: none equals an expert demo's start."""
     env = TaskEnv(make_task("pick_place"))

@@ -40,21 +40,22 @@ def eval_image_fn(train_config: dict[str, Any]):
     return view
 
 
-def evaluate(
+def checkpoint_rollouts(
     checkpoint: str | os.PathLike,
     *,
     rollouts: int = 50,
     seed: int = 0,
     variant: str = "in_distribution",
-    out_dir: str | os.PathLike | None = None,
     batch: int = 10,
     horizon: int | None = None,
     device: str = "cpu",
     progress: bool = True,
     temporal_ensemble: bool = True,
-) -> dict[str, Any]:
-    """Run `rollouts` episodes; write `eval_<variant>_seed<seed>.json`, a strip of the first rollout's
-    frames (`.png`) and its GIF beside the checkpoint (or in `out_dir`); return the summary."""
+    record_frames: bool = True,
+    on_step=None,
+) -> tuple[dict[str, Any], RolloutResults]:
+    """The checkpoint (as `load_checkpoint` returns it) and `rollouts` episodes of its policy in the
+    built-in task its data came from; nothing is written. `on_step` as `run_rollouts` takes it."""
     device = resolve_device(device, "--device")
     ckpt = load_checkpoint(checkpoint, map_location=device)
     info = ckpt["data"]
@@ -85,15 +86,46 @@ def evaluate(
         batch=batch,
         horizon=horizon,
         temporal_ensemble=temporal_ensemble,
+        record_frames=record_frames,
         device=device,
         progress=bar.update if bar is not None else None,
+        on_step=on_step,
     )
     if bar is not None:
         bar.close()
+    return ckpt, results
+
+
+def evaluate(
+    checkpoint: str | os.PathLike,
+    *,
+    rollouts: int = 50,
+    seed: int = 0,
+    variant: str = "in_distribution",
+    out_dir: str | os.PathLike | None = None,
+    batch: int = 10,
+    horizon: int | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+    temporal_ensemble: bool = True,
+) -> dict[str, Any]:
+    """Run `rollouts` episodes; write `eval_<variant>_seed<seed>.json`, a strip of the first rollout's
+    frames (`.png`) and its GIF beside the checkpoint (or in `out_dir`); return the summary."""
+    ckpt, results = checkpoint_rollouts(
+        checkpoint,
+        rollouts=rollouts,
+        seed=seed,
+        variant=variant,
+        batch=batch,
+        horizon=horizon,
+        device=device,
+        progress=progress,
+        temporal_ensemble=temporal_ensemble,
+    )
     summary = {
         "checkpoint": str(checkpoint),
         "step": int(ckpt["step"]),
-        "task": info["task"],
+        "task": ckpt["data"]["task"],
         "variant": variant,
         "seed": seed,
         "horizon": horizon,
@@ -138,4 +170,4 @@ def save_gif(results: RolloutResults, path: Path, every: int = 4) -> None:
     os.replace(tmp, path)
 
 
-__all__ = ["eval_image_fn", "evaluate", "save_gif", "save_strip"]
+__all__ = ["checkpoint_rollouts", "eval_image_fn", "evaluate", "save_gif", "save_strip"]

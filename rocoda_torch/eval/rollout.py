@@ -144,11 +144,14 @@ def run_rollouts(
     record_frames: bool = True,
     device: str | torch.device = "cpu",
     progress: Callable[[int], None] | None = None,
+    on_step: Callable[[int, int, TaskEnv], None] | None = None,
 ) -> RolloutResults:
     """`num_rollouts` closed-loop episodes of `policy`, `batch` at a time. Without temporal ensembling the
     policy is queried every `query_every` steps (default: its chunk) and its chunk executed open loop.
     `eval_image(camera, images)` maps rendered (B, 3, H, W) frames as the training data's sample
-    transforms would on average (see `CameraTransform.eval_image`)."""
+    transforms would on average (see `CameraTransform.eval_image`). `on_step(rollout, t, env)` is called
+    after each step of each running episode, to measure what the rates do not say (it must not change the
+    scene)."""
     import time
 
     configs = variant_configs(task, task_config, variant, num_rollouts)
@@ -178,6 +181,7 @@ def run_rollouts(
             device=torch.device(device),
             out=out,
             miss_grasp=variant == "missed_grasp",
+            on_step=on_step,
         )
         if progress:
             progress(len(idx))
@@ -210,6 +214,7 @@ def _run_batch(
     device: torch.device,
     out: RolloutResults,
     miss_grasp: bool = False,
+    on_step: Callable[[int, int, TaskEnv], None] | None = None,
 ) -> None:
     n = len(envs)
     for env, i in zip(envs, indices, strict=True):
@@ -256,6 +261,8 @@ def _run_batch(
                 misses[j].before_step(actions[j][miss_col], bool(holding[j]))
             env.step(actions[j])
             out.env_steps += 1
+            if on_step is not None:
+                on_step(indices[j], t, env)
             signals = env.signals()
             for k, on in signals.items():
                 reached.setdefault(k, np.zeros(n, bool))[j] |= on

@@ -1,0 +1,192 @@
+"""How far from its socket a three-piece-assembly policy sets each piece down: the measurement behind "no
+row seats piece 1", which task success and the subtask rates cannot give.
+
+    python benchmarks/placement_error.py CKPT [CKPT ...] [--rollouts 20] [--seed 1000]
+
+Each checkpoint (a policy trained on `three_piece_assembly`, e.g. a `paper_tables.py` run's last
+`checkpoints/step_*.pt`) is rolled out as `rocoda eval` does, on the same initial scenes for the same
+`--seed` (`paper_tables.py` evaluates training seed S with seed 1000 + S, so its first rollouts are these).
+At every step the script reads each piece's pose in its support's frame (piece 1 in the base, piece 2 in
+piece 1), relative to where the seated piece sits, and records for each rollout:
+
+- carried: the piece, grasped, came within 2 cm (each of x and y) of its seat;
+- set down: after a grasp, the piece, free of the arm, rested within 2 cm of its seat;
+- of the set-down rollouts, at the step the free piece was closest to its seat: the x/y error (the larger
+  of the two, as the seat check tests each), the height above the seat, and the heading error (modulo the
+  half turn a rectangle allows). The seat check (`insert_1`, `insert_2`) asks for 4 mm, 4 mm and 0.1 rad.
+
+Rows are named by the run folder (`<row>/seed<S>-<digest>`). Nothing in the run folders is written.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless the caller chose a backend
+
+import argparse
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from _report import report, table
+
+from rocoda_torch.eval.evaluate import checkpoint_rollouts
+from rocoda_torch.eval.train import load_checkpoint
+from rocoda_torch.sim.tasks.three_piece_assembly import (
+    SEAT_TOL_XY,
+    SEAT_TOL_YAW,
+    SEAT_TOL_Z,
+    SEATED_1,
+    SEATED_2,
+)
+from rocoda_torch.sim.tasks.vocabulary import ARM, in_frame, released, yaw_of
+
+NEAR = 0.02  # m, each of x and y: "at the socket"
+# (piece, support, where the seated piece's centre sits in the support's frame, the piece's grasp signal)
+PAIRS = (("piece_1", "base", SEATED_1, "grasp_1"), ("piece_2", "piece_1", SEATED_2, "grasp_2"))
+
+
+@dataclass
+class PieceWatch:
+    """One rollout, one piece: what it came to, and its closest free rest near the seat."""
+
+    grasped: bool = False
+    carried: bool = False
+    set_down: bool = False
+    best: tuple[float, float, float] | None = None  # (x/y error, height above seat, heading error)
+
+
+@dataclass
+class CheckpointWatch:
+    pieces: dict[int, dict[str, PieceWatch]] = field(default_factory=dict)
+
+    def __call__(self, rollout: int, t: int, env) -> None:
+        scene = env.scene
+        signals = env.signals()
+        watches = self.pieces.setdefault(rollout, {p: PieceWatch() for p, *_ in PAIRS})
+        for piece, support, where, grasp in PAIRS:
+            w = watches[piece]
+            offset = in_frame(scene, piece, support) - where
+            xy = float(np.abs(offset[:2]).max())
+            if signals[grasp]:
+                w.grasped = True
+                w.carried |= xy < NEAR
+            elif w.grasped and xy < NEAR and released(scene, ARM, piece):
+                w.set_down = True
+                if w.best is None or xy < w.best[0]:
+                    Ts, Tp = scene.object_pose_matrix(support), scene.object_pose_matrix(piece)
+                    rel = yaw_of(Ts[:3, :3].T @ Tp[:3, :3])
+                    heading = abs((rel + math.pi / 2) % math.pi - math.pi / 2)
+                    w.best = (xy, float(offset[2]), heading)
+
+
+def label(checkpoint: str) -> str:
+    run = Path(checkpoint).resolve().parent.parent
+    return f"{run.parent.name}/{run.name}"
+
+
+def median(values: list[float], scale: float, digits: int = 1) -> str:
+    return f"{np.median(values) * scale:.{digits}f}" if values else "-"
+
+
+def watch_checkpoint(path: str, rollouts: int, seed: int, horizon: int | None) -> tuple[int, dict]:
+    """(rollouts run, rollout -> piece -> PieceWatch's fields) of one checkpoint (plain values, so that
+    a worker process can hand them back)."""
+    task = load_checkpoint(path)["data"]["task"]
+    if task != "three_piece_assembly":
+        raise SystemExit(f"{path}: a policy for {task!r}, not three_piece_assembly")
+    watch = CheckpointWatch()
+    _, outcome = checkpoint_rollouts(
+        path,
+        rollouts=rollouts,
+        seed=seed,
+        horizon=horizon,
+        progress=False,
+        record_frames=False,
+        on_step=watch,
+    )
+    pieces = {i: {p: asdict(w) for p, w in ws.items()} for i, ws in watch.pieces.items()}
+    return len(outcome.success), pieces
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("checkpoints", nargs="+", help="three_piece_assembly checkpoints")
+    parser.add_argument("--rollouts", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument(
+        "--workers", type=int, default=1, help="checkpoints rolled out at once, one a process"
+    )
+    parser.add_argument("--quick", action="store_true", help="3 rollouts of 100 steps each")
+    args = parser.parse_args()
+    rollouts, horizon = (3, 100) if args.quick else (args.rollouts, None)
+    jobs = [(path, rollouts, args.seed, horizon) for path in args.checkpoints]
+    if args.workers > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            watched = pool.starmap(watch_checkpoint, jobs)
+    else:
+        watched = [watch_checkpoint(*job) for job in jobs]
+    rows, results = [], {}
+    for path, (n, pieces) in zip(args.checkpoints, watched, strict=True):
+        name = label(path)
+        for piece, *_ in PAIRS:
+            ws = [PieceWatch(**pieces[i][piece]) if i in pieces else PieceWatch() for i in range(n)]
+            best = [w.best for w in ws if w.best is not None]
+            xy, dz, heading = ([b[k] for b in best] for k in range(3))
+            within_xy = sum(e < SEAT_TOL_XY for e in xy)
+            within_yaw = sum(h < SEAT_TOL_YAW for h in heading)
+            within_all = sum(e < SEAT_TOL_XY and h < SEAT_TOL_YAW and abs(z) < SEAT_TOL_Z for e, z, h in best)
+            rows.append(
+                [
+                    name,
+                    piece,
+                    f"{sum(w.grasped for w in ws)} / {n}",
+                    f"{sum(w.carried for w in ws)}",
+                    f"{len(best)}",
+                    median(xy, 1000),
+                    median(dz, 1000),
+                    median([math.degrees(h) for h in heading], 1),
+                    f"{within_xy}",
+                    f"{within_yaw}",
+                    f"{within_all}",
+                ]
+            )
+            key = f"{name.split('/')[0]}_{piece}"
+            results[f"set_down_rate_{key}"] = len(best) / n if n else math.nan
+            results[f"seated_pose_rate_{key}"] = within_all / n if n else math.nan
+    header = [
+        "run",
+        "piece",
+        "grasped",
+        "carried to the socket",
+        "set down near it",
+        "median x/y error (mm)",
+        "median height above seat (mm)",
+        "median heading error (deg)",
+        "x/y within 4 mm",
+        "heading within 0.1 rad",
+        "all three within the seat check",
+    ]
+    body = (
+        f"{rollouts} rollouts a checkpoint, seed {args.seed}"
+        f"{f', {horizon} steps' if horizon else ''}. Errors are those of each rollout's closest free rest "
+        f"within {NEAR * 100:.0f} cm of the seat; the last three columns count rollouts.\n\n"
+        + table(header, rows)
+    )
+    report(
+        "placement_error",
+        "Three-piece assembly: how far from the socket each piece is set down",
+        body,
+        results,
+        args.quick,
+    )
+
+
+if __name__ == "__main__":
+    main()
