@@ -87,6 +87,13 @@ def label(checkpoint: str) -> str:
     return f"{run.parent.name}/{run.name}"
 
 
+def shown(path: str) -> str:
+    """`path` with the home folder as `~`, so that the report names no user."""
+    home = str(Path.home())
+    full = str(Path(path).resolve())
+    return "~" + full[len(home) :] if full.startswith(home + os.sep) else full
+
+
 def median(values: list[float], scale: float, digits: int = 1) -> str:
     return f"{np.median(values) * scale:.{digits}f}" if values else "-"
 
@@ -176,7 +183,10 @@ def main() -> None:
     body = (
         f"{rollouts} rollouts a checkpoint, seed {args.seed}"
         f"{f', {horizon} steps' if horizon else ''}. Errors are those of each rollout's closest free rest "
-        f"within {NEAR * 100:.0f} cm of the seat; the last three columns count rollouts.\n\n"
+        f"within {NEAR * 100:.0f} cm of the seat; the last three columns count rollouts. The checkpoints "
+        f"(with `--rollouts {rollouts} --seed {args.seed}`):\n\n"
+        + "".join(f"- `{shown(p)}`\n" for p in args.checkpoints)
+        + "\n"
         + table(header, rows)
     )
     report(
