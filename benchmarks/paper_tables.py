@@ -201,6 +201,7 @@ TABLES["main_lowdim"] = {
 TABLES["regrasp_lowdim"] = {**TABLES["regrasp"], "cameras": [], "profile": {"steps": 6000}}
 # The scaling table with the low-dim policy, the same 6,000 steps at every dataset size.
 TABLES["scaling_lowdim"] = {**TABLES["scaling"], "cameras": [], "profile": {"steps": 6000}}
+TABLES["scaling_coffee_lowdim"] = {**TABLES["scaling_coffee"], "cameras": [], "profile": {"steps": 6000}}
 
 # Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half
 # of 50 in-distribution rollouts (the bar; lerobot's ACT: 18 of 30 on the same kind of data).
@@ -272,6 +273,18 @@ PAPER = {
         "200_plain": 10,
         "1000_causal": 70,
         "1000_plain": 63,
+    },
+    "scaling_coffee": {
+        "10_causal": 0,
+        "10_plain": 0,
+        "50_causal": 4,
+        "50_plain": 9,
+        "100_causal": 12,
+        "100_plain": 9,
+        "200_causal": 23,
+        "200_plain": 21,
+        "1000_causal": 50,
+        "1000_plain": 47,
     },
 }
 
@@ -485,6 +498,12 @@ def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
     return record
 
 
+CELL_NOTE = (
+    "A success cell is the mean over seeds ± their population standard deviation (numpy's default,"
+    " ddof 0), then the number of seeds.\n\n"
+)
+
+
 def mean_std(values: list[float]) -> str:
     if not values:
         return "-"
@@ -566,7 +585,8 @@ def report_tables(records: list[dict], profile_digests: set[str] | None) -> tupl
                 else ""
             )
             + f"{prof['rollouts']} rollouts per (row, seed)"
-            + ". Success: task success at any step of the horizon; the last checkpoint.\n\n"
+            + ". Success: task success at any step of the horizon; the last checkpoint. "
+            + CELL_NOTE
             + _machines_line(recs)
             + table(header, rows)
         )
