@@ -202,6 +202,22 @@ TABLES["regrasp_lowdim"] = {**TABLES["regrasp"], "cameras": [], "profile": {"ste
 # The scaling table with the low-dim policy, the same 6,000 steps at every dataset size.
 TABLES["scaling_lowdim"] = {**TABLES["scaling"], "cameras": [], "profile": {"steps": 6000}}
 TABLES["scaling_coffee_lowdim"] = {**TABLES["scaling_coffee"], "cameras": [], "profile": {"steps": 6000}}
+# Not the paper's: the low-dim ACT with a token of the objects' positions relative to the end effector
+# (`object_offsets`), beside the same rows without it. On coffee the plain policy closes its gripper
+# where the pod is on average, not where it is (benchmarks/grasp_error.py; docs/results.md).
+TABLES["offsets_coffee_lowdim"] = {
+    "task": "coffee",
+    "cameras": [],
+    "variants": ["in_distribution"],
+    "profile": {"steps": 6000},
+    "rows": {
+        "200_plain": [se3(200)],
+        "200_offsets": [se3(200)],
+        "1000_plain": [se3(1000)],
+        "1000_offsets": [se3(1000)],
+    },
+    "row_policy": {"200_offsets": {"object_offsets": True}, "1000_offsets": {"object_offsets": True}},
+}
 
 # Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half
 # of 50 in-distribution rollouts (the issue's bar; lerobot's ACT: 18 of 30 on the same kind of data).

@@ -27,10 +27,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless the calle
 import argparse
 import math
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 from _report import report, table
+from _runs import median, run_label, shown
 
 from rocoda_torch.eval.evaluate import checkpoint_rollouts
 from rocoda_torch.eval.train import load_checkpoint
@@ -82,22 +82,6 @@ class CheckpointWatch:
                     w.best = (xy, float(offset[2]), heading)
 
 
-def label(checkpoint: str) -> str:
-    run = Path(checkpoint).resolve().parent.parent
-    return f"{run.parent.name}/{run.name}"
-
-
-def shown(path: str) -> str:
-    """`path` with the home folder as `~`, so that the report names no user."""
-    home = str(Path.home())
-    full = str(Path(path).resolve())
-    return "~" + full[len(home) :] if full.startswith(home + os.sep) else full
-
-
-def median(values: list[float], scale: float, digits: int = 1) -> str:
-    return f"{np.median(values) * scale:.{digits}f}" if values else "-"
-
-
 def watch_checkpoint(path: str, rollouts: int, seed: int, horizon: int | None) -> tuple[int, dict]:
     """(rollouts run, rollout -> piece -> PieceWatch's fields) of one checkpoint (plain values, so that
     a worker process can hand them back)."""
@@ -141,7 +125,7 @@ def main() -> None:
         watched = [watch_checkpoint(*job) for job in jobs]
     rows, results = [], {}
     for path, (n, pieces) in zip(args.checkpoints, watched, strict=True):
-        name = label(path)
+        name = run_label(path)
         for piece, *_ in PAIRS:
             ws = [PieceWatch(**pieces[i][piece]) if i in pieces else PieceWatch() for i in range(n)]
             best = [w.best for w in ws if w.best is not None]

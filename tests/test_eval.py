@@ -464,3 +464,56 @@ def test_per_camera_keypoint_tokens_give_one_token_a_camera_and_train_the_backbo
 def test_an_unknown_backbone_is_refused():
     with pytest.raises(ValueError, match="backbone must be one of"):
         ACTPolicy(obs_keys=["a"], obs_dims={"a": 3}, action_dim=7, cameras=["c"], backbone="resnet")
+
+
+def test_object_offsets_token_holds_each_object_minus_the_gripper_as_the_simulator_places_them(tmp_path):
+    """`"object_offsets": true`: the policy's extra token is, for every object, its centre minus the
+    gripper's, read here from the physics at a recorded state (not from the observation it is computed
+    from); the policy trains and acts with it, and the checkpoint rebuilds it."""
+    from rocoda_torch.eval.act import OFFSETS_KEY, object_offsets
+
+    policy = {"name": "act", "chunk": 8, "d_model": 32, "ff_dim": 64, "heads": 2, "enc_layers": 1}
+    cfg = small_config(tmp_path, policy={**policy, "object_offsets": True})
+    summary = train(cfg, tmp_path / "run", progress=False)
+    assert summary["final_loss"] < 0.6 * float(np.mean(summary["first_losses"]))
+    ckpt = load_checkpoint(summary["checkpoint"])
+    pairs = ckpt["policy_config"]["object_offsets"]
+    env = TaskEnv(make_task("pick_place"))
+    assert [k for k, _ in pairs] == ["robot0_eef_pos"] * len(env.objects)
+    episode = build_dataset(cfg, progress=False).episodes[0]
+    t = len(episode) // 2
+    env.set_state(episode.states[t])
+    gripper = env.scene.eef_pose_matrix("robot0")[:3, 3]
+    physical = np.concatenate([env.scene.object_pose_matrix(o)[:3, 3] - gripper for o in env.objects])
+    obs = {k: np.asarray(v[t]) for k, v in episode.obs.items()}
+    assert np.allclose(object_offsets(obs, [tuple(p) for p in pairs]), physical, atol=1e-6)
+    # the token's statistics are those of the offsets, not of the absolute positions
+    std = ckpt["model"][f"normalizer.std__{OFFSETS_KEY}"]
+    assert std.shape == (3 * len(env.objects),) and torch.all(std > 0)
+    rebuilt = policy_from_checkpoint(ckpt)
+    assert rebuilt.object_offsets == [tuple(p) for p in pairs]
+    batch = {"obs": {k: torch.as_tensor(v[None, None], dtype=torch.float32) for k, v in obs.items()}}
+    assert rebuilt.predict_chunk(batch).shape == (1, 8, 7)
+
+
+def test_object_offsets_refuse_an_object_key_of_another_layout(tmp_path):
+    """A file whose `object` observation is not the simulator's pose layout (robosuite's holds other
+    observables) is refused, naming the demo, rather than read at the wrong columns."""
+    from rocoda_torch.io.robomimic import read_robomimic, write_robomimic
+
+    source = tmp_path / "source.hdf5"
+    plain = small_config(tmp_path)
+    from rocoda_torch.eval.train import source_file
+
+    episodes = read_robomimic(source_file(plain, progress=False))
+    for e in episodes:
+        e.obs["object"] = np.asarray(e.obs["object"])[:, 3:]  # positions dropped: another layout
+    write_robomimic(episodes, source)
+    policy = {"name": "act", "chunk": 8, "d_model": 32, "ff_dim": 64, "heads": 2, "enc_layers": 1}
+    cfg = small_config(tmp_path, source={"file": str(source)}, policy={**policy, "object_offsets": True})
+    with pytest.raises(ConfigError, match=r"object_offsets: demo 'demo_0' of .*source\.hdf5.*'object'"):
+        train(cfg, tmp_path / "run", progress=False)
+    keys = ["robot0_eef_pos", "robot0_gripper_qpos"]
+    cfg = small_config(tmp_path, obs_keys=keys, policy={**policy, "object_offsets": True})
+    with pytest.raises(ConfigError, match=r"object_offsets needs the obs keys \['object'\]"):
+        train(cfg, tmp_path / "run2", progress=False)

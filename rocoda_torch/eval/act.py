@@ -14,6 +14,12 @@ sized for CPUs.
   reaches the action head (a known bug); `dec_layers` > 1 stacks real layers.
 
 With `cameras=()` it is the low-dim variant (proprio and object poses as tokens).
+
+`object_offsets`: extra input, one more token holding each object's position minus an end-effector's
+(pairs of an `*_eef_pos` key and where an object's position starts in the `object` key; `rocoda train`
+fills them in from `"object_offsets": true`). Normalised over the whole dataset, an object's start position
+varies little (a coffee pod carried 30 cm to the machine has a y spread four times its start range), and
+the policy then under-uses it: measured in docs/results.md.
 """
 
 from __future__ import annotations
@@ -26,6 +32,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from .policy import Normalizer, Policy
+
+OBJECT_KEY = "object"  # the objects' poses (per object: position, quaternion, inner joints)
+OFFSETS_KEY = "object_offsets"  # the derived token's normaliser key
 
 
 class ConvBackbone(nn.Module):
@@ -140,10 +149,20 @@ class ACTPolicy(Policy):
         keypoints: int = 32,
         keypoint_tokens: str = "per_keypoint",
         obs_horizon: int = 1,
+        object_offsets: Sequence[Sequence[Any]] = (),
     ) -> None:
         super().__init__(obs_keys=obs_keys, cameras=cameras, chunk=chunk, obs_horizon=obs_horizon)
         if not obs_keys and not cameras:
             raise ValueError("ACTPolicy needs at least one low-dim key or camera")
+        self.object_offsets = [(str(key), int(column)) for key, column in object_offsets]
+        if OFFSETS_KEY in obs_keys:
+            raise ValueError(f"the obs key {OFFSETS_KEY!r} is the name of ACT's derived offsets token")
+        if self.object_offsets:
+            missing = sorted(({OBJECT_KEY} | {k for k, _ in self.object_offsets}) - set(obs_keys))
+            if missing:
+                raise ValueError(
+                    f"object_offsets needs the obs keys {missing} (the policy has {list(obs_keys)})"
+                )
         if backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {list(BACKBONES)}, got {backbone!r}")
         self._config = {
@@ -167,12 +186,17 @@ class ACTPolicy(Policy):
             "keypoints": int(keypoints),
             "keypoint_tokens": keypoint_tokens,
             "obs_horizon": obs_horizon,
+            "object_offsets": [list(pair) for pair in self.object_offsets],
         }
         self.action_dim = int(action_dim)
         self.latent_dim = latent_dim
         self.kl_weight = kl_weight
         dims = {**{k: int(obs_dims[k]) for k in obs_keys}, "actions": self.action_dim}
-        self.normalizer = Normalizer(self.obs_keys, dims)
+        # The keys that become tokens: the observation keys, then the derived offsets.
+        self.token_keys = self.obs_keys + ((OFFSETS_KEY,) if self.object_offsets else ())
+        if self.object_offsets:
+            dims[OFFSETS_KEY] = 3 * len(self.object_offsets)
+        self.normalizer = Normalizer(self.token_keys, dims)
 
         def layer_stack(n: int) -> nn.TransformerEncoder:
             layer = nn.TransformerEncoderLayer(
@@ -182,16 +206,16 @@ class ACTPolicy(Policy):
 
         # CVAE encoder: [CLS, key tokens, action tokens].
         self.cvae_cls = nn.Parameter(torch.zeros(1, 1, d_model))
-        self.cvae_keys = nn.ModuleDict({_mod(k): nn.Linear(dims[k], d_model) for k in self.obs_keys})
+        self.cvae_keys = nn.ModuleDict({_mod(k): nn.Linear(dims[k], d_model) for k in self.token_keys})
         self.cvae_action = nn.Linear(self.action_dim, d_model)
-        self.cvae_pos = nn.Parameter(torch.zeros(1, 1 + len(self.obs_keys) + self.chunk, d_model))
+        self.cvae_pos = nn.Parameter(torch.zeros(1, 1 + len(self.token_keys) + self.chunk, d_model))
         self.cvae = layer_stack(cvae_layers)
         self.latent_out = nn.Linear(d_model, 2 * latent_dim)
 
         # Policy encoder: [z, key tokens, image tokens].
         self.latent_in = nn.Linear(latent_dim, d_model)
-        self.key_in = nn.ModuleDict({_mod(k): nn.Linear(dims[k], d_model) for k in self.obs_keys})
-        self.token_type = nn.Parameter(torch.zeros(1, 1 + len(self.obs_keys), d_model))
+        self.key_in = nn.ModuleDict({_mod(k): nn.Linear(dims[k], d_model) for k in self.token_keys})
+        self.token_type = nn.Parameter(torch.zeros(1, 1 + len(self.token_keys), d_model))
         if self.cameras:
             if backbone == "grid":
                 self.backbone = ConvBackbone(d_model, backbone_width)
@@ -224,12 +248,15 @@ class ACTPolicy(Policy):
             if k not in obs:
                 raise KeyError(f"the batch has no observation {k!r} (it has {sorted(obs)})")
             out[k] = self.normalizer.normalize(k, obs[k][:, -1].float())
+        if self.object_offsets:
+            raw = object_offsets({k: obs[k][:, -1].float() for k in obs}, self.object_offsets)
+            out[OFFSETS_KEY] = self.normalizer.normalize(OFFSETS_KEY, raw)
         return out
 
     def _context(self, batch: Mapping[str, Any], z: torch.Tensor) -> torch.Tensor:
         keys = self._keys(batch["obs"])
         tokens = [self.latent_in(z)[:, None]]
-        tokens += [self.key_in[_mod(k)](keys[k])[:, None] for k in self.obs_keys]
+        tokens += [self.key_in[_mod(k)](keys[k])[:, None] for k in self.token_keys]
         context = torch.cat(tokens, 1) + self.token_type
         if self.cameras:
             frames = torch.stack([batch["images"][c][:, -1] for c in self.cameras], 1)  # (B, C, 3, H, W)
@@ -261,9 +288,9 @@ class ACTPolicy(Policy):
         keys = self._keys(batch["obs"])
         b = actions.shape[0]
         tokens = [self.cvae_cls.expand(b, -1, -1)]
-        tokens += [self.cvae_keys[_mod(k)](keys[k])[:, None] for k in self.obs_keys]
+        tokens += [self.cvae_keys[_mod(k)](keys[k])[:, None] for k in self.token_keys]
         tokens.append(self.cvae_action(actions))
-        mask = torch.cat((torch.zeros(b, 1 + len(self.obs_keys), dtype=torch.bool), pad.cpu()), 1)
+        mask = torch.cat((torch.zeros(b, 1 + len(self.token_keys), dtype=torch.bool), pad.cpu()), 1)
         encoded = self.cvae(
             torch.cat(tokens, 1) + self.cvae_pos, src_key_padding_mask=mask.to(actions.device)
         )
@@ -289,9 +316,28 @@ class ACTPolicy(Policy):
         return self.normalizer.denormalize("actions", pred)
 
 
+def object_offsets(obs: Mapping[str, Any], pairs: Sequence[tuple[str, int]]):
+    """(..., 3 * len(pairs)): for each (eef key, column), the object position at `column` of the `object`
+    key minus that end effector's position (tensors or arrays, leading dimensions kept)."""
+    parts = [obs[OBJECT_KEY][..., c : c + 3] - obs[key] for key, c in pairs]
+    if isinstance(parts[0], torch.Tensor):
+        return torch.cat(parts, -1)
+    import numpy as np
+
+    return np.concatenate(parts, -1)
+
+
 def _mod(key: str) -> str:
     # ModuleDict keys may not contain dots.
     return key.replace(".", "_")
 
 
-__all__ = ["BACKBONES", "KEYPOINT_TOKENS", "ACTPolicy", "ConvBackbone", "KeypointBackbone"]
+__all__ = [
+    "BACKBONES",
+    "KEYPOINT_TOKENS",
+    "OFFSETS_KEY",
+    "ACTPolicy",
+    "ConvBackbone",
+    "KeypointBackbone",
+    "object_offsets",
+]

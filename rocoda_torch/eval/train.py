@@ -125,6 +125,17 @@ def build_policy(cfg: TrainConfig, dataset: AugmentedDemoDataset) -> Policy:
     options = {k: v for k, v in cfg.policy.items() if k != "name"}
     cls = POLICIES[cfg.policy["name"]]
     dims = {k: int(dataset.stats[k]["mean"].numel()) for k in dataset.obs_keys}
+    stats = dataset.stats
+    offsets = options.get("object_offsets")
+    if offsets is True:
+        from .offsets import offset_stats, resolve_object_offsets
+
+        options["object_offsets"] = resolve_object_offsets(dataset, cfg.where)
+        stats = {**stats, **offset_stats(dataset.episodes, options["object_offsets"])}
+    elif offsets in (False, None):
+        options.pop("object_offsets", None)
+    else:
+        raise ConfigError(f"{cfg.where}: policy option object_offsets must be true or false, got {offsets!r}")
     try:
         policy = cls(
             obs_keys=list(dataset.obs_keys),
@@ -136,7 +147,7 @@ def build_policy(cfg: TrainConfig, dataset: AugmentedDemoDataset) -> Policy:
         )
     except TypeError as exc:
         raise ConfigError(f"{cfg.where}: policy {cfg.policy['name']!r}: {exc}") from None
-    policy.fit_stats(dataset.stats)
+    policy.fit_stats(stats)
     return policy
 
 

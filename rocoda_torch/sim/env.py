@@ -253,6 +253,14 @@ class ControlledEnv(ABC):
             parts.append(np.concatenate((q[:, :3], quat_wxyz_to_xyzw(q[:, 3:7]), inner), axis=1))
         return np.concatenate(parts, axis=1) if parts else np.zeros((len(states), 0))
 
+    def object_position_columns(self) -> dict[str, int]:
+        """Where each object's position (3 values) starts in the 'object' observation of `object_obs_of`."""
+        out, start = {}, 0
+        for name in self.objects:
+            out[name] = start
+            start += 7 + len(self.scene.object_joint_qpos_index(name))
+        return out
+
     def observations_of(self, states: np.ndarray, eef_poses: np.ndarray) -> dict[str, np.ndarray]:
         """`observe()` along recorded flat states and (T, n_arms, 4, 4) end-effector poses, without
         simulating (the same keys and values as stepping through the states would give)."""

@@ -1,0 +1,237 @@
+"""Where a policy's gripper closes on the object of its task's first grasp, beside where the demos it was
+trained on close: the measurement behind "the grasp rate does not rise with the demos", which the
+subtask rates cannot explain.
+
+    python benchmarks/grasp_error.py CKPT [CKPT ...] [--rollouts 20] [--seed 1000] [--demos 200]
+
+Each checkpoint (e.g. a `paper_tables.py` run's last `checkpoints/step_*.pt`) is rolled out as `rocoda eval`
+does, on the same initial scenes for the same `--seed` (`paper_tables.py` evaluates training seed S with
+seed 1000 + S, so its first rollouts are these). The grasp is the task's first subtask with a signal and a
+target object (coffee: the pod; stack_three: the first cube). At the first control step whose gripper
+command closes (the command > 0), the script reads the object's centre in the gripper's frame:
+
+- along: along the fingers' closing axis (what the open fingers' span forgives);
+- across: the other horizontal axis of the hand (what the finger pads' width forgives);
+- height: the grip point above the object's centre, in the world's z;
+- pushed: how far the object has moved on the table since the episode began (the approach shoved it);
+
+and whether that first close ends in the grasp signal before the gripper reopens, and whether the rollout
+ever grasps. The same is read from the checkpoint's own training data (rebuilt from its config: the cache
+serves it), in the first `--demos` episodes, from the recorded state after each one's first closing action,
+so the rollouts' errors stand next to the spread the policy was shown. Nothing in the run folders is
+written.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless the caller chose a backend
+
+import argparse
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from _report import report, table
+from _runs import median, run_label, shown
+
+from rocoda_torch.eval.config import TrainConfig
+from rocoda_torch.eval.evaluate import checkpoint_rollouts
+from rocoda_torch.eval.rollout import grasp_target
+from rocoda_torch.eval.train import build_dataset, load_checkpoint
+from rocoda_torch.sim.task_env import TaskEnv
+from rocoda_torch.sim.tasks import make_task
+
+
+@dataclass
+class Close:
+    """The object at a gripper's first close, in the gripper's frame (m), and what came of it."""
+
+    along: float
+    across: float
+    height: float
+    pushed: float
+    step: int
+    grasped: bool = False  # the grasp signal came on before the gripper reopened
+
+
+def close_at(env, arm: str, obj: str, start_xy: np.ndarray, step: int) -> Close:
+    scene = env.scene
+    T = scene.eef_pose_matrix(arm)
+    p = scene.object_pose_matrix(obj)[:3, 3]
+    local = T[:3, :3].T @ (p - T[:3, 3])  # grip frame: y the closing axis, z the approach
+    return Close(
+        along=float(local[1]),
+        across=float(local[0]),
+        height=float(T[2, 3] - p[2]),
+        pushed=float(np.linalg.norm(p[:2] - start_xy)),
+        step=step,
+    )
+
+
+@dataclass
+class RolloutWatch:
+    """One rollout: its first close, and whether it ever grasped."""
+
+    first: Close | None = None
+    closed: bool = False  # the gripper is commanded closed now
+    settled: bool = False  # the first close period is over
+    ever: bool = False
+    start_xy: np.ndarray | None = None
+
+
+class GraspWatch:
+    def __init__(self, arm: str, signal: str, obj: str) -> None:
+        self.arm, self.signal, self.obj = arm, signal, obj
+        self.rollouts: dict[int, RolloutWatch] = {}
+
+    def __call__(self, rollout: int, t: int, env) -> None:
+        w = self.rollouts.setdefault(rollout, RolloutWatch())
+        if w.start_xy is None:
+            # after the first action: the object has not been reached in one control step
+            w.start_xy = env.scene.object_pose_matrix(self.obj)[:2, 3].copy()
+        closing = env.controllers[self.arm].gripper_goal > 0
+        on = bool(env.signals().get(self.signal, False))
+        w.ever |= on
+        if closing and w.first is None:
+            w.first = close_at(env, self.arm, self.obj, w.start_xy, t)
+        if w.first is not None and not w.settled:
+            w.first.grasped |= on
+            w.settled = w.closed and not closing  # reopened: the first close is over
+        w.closed = closing
+
+
+def demo_closes(ckpt: dict, count: int) -> list[Close]:
+    """The first close of each of the first `count` training episodes of the checkpoint's data."""
+    info = ckpt["data"]
+    cfg = TrainConfig.from_dict(ckpt["train_config"], where="<checkpoint>")
+    episodes = build_dataset(cfg, progress=False).episodes
+    env = TaskEnv(make_task(info["task"], **info["task_config"]), action_kind=info["action_kind"])
+    arm, _, obj = grasp_target(env.task)
+    col = list(env.arms).index(arm) * env.dims_per_arm + env.dims_per_arm - 1
+    closes = []
+    for e in list(episodes)[:count]:
+        shut = np.flatnonzero(e.actions[:, col] > 0)
+        if not len(shut) or shut[0] + 1 >= len(e):
+            continue
+        t = int(shut[0])
+        env.set_state(e.states[0])
+        start_xy = env.scene.object_pose_matrix(obj)[:2, 3].copy()
+        env.set_state(e.states[t + 1])  # after the first closing action, as the rollouts are read
+        closes.append(close_at(env, arm, obj, start_xy, t))
+    env.scene.close()
+    return closes
+
+
+def watch_checkpoint(path: str, rollouts: int, seed: int, demos: int) -> dict:
+    """Plain values (a worker process hands them back): the rollouts' and the demos' closes."""
+    ckpt = load_checkpoint(path)
+    task = make_task(ckpt["data"]["task"], **ckpt["data"]["task_config"])
+    arm, signal, obj = grasp_target(task)
+    watch = GraspWatch(arm, signal, obj)
+    _, outcome = checkpoint_rollouts(
+        path, rollouts=rollouts, seed=seed, progress=False, record_frames=False, on_step=watch
+    )
+    n = len(outcome.success)
+    ws = [watch.rollouts.get(i, RolloutWatch()) for i in range(n)]
+    return {
+        "task": task.name,
+        "object": obj,
+        "rollouts": [asdict(w.first) if w.first else None for w in ws],
+        "ever": [w.ever for w in ws],
+        "demos": [asdict(c) for c in demo_closes(ckpt, demos)],
+    }
+
+
+def spread(values: list[float]) -> str:
+    """Median and the 10-90 % range, in mm."""
+    if not values:
+        return "-"
+    lo, mid, hi = np.percentile(np.asarray(values) * 1000, [10, 50, 90])
+    return f"{mid:+.0f} ({lo:+.0f} .. {hi:+.0f})"
+
+
+def row(name: str, closes: list[Close], n: int, ever: int | None) -> list[str]:
+    """`ever` None: a row of recorded demos, where nothing is stepped, so no grasp is judged."""
+    col = lambda k: [getattr(c, k) for c in closes]
+    return [
+        name,
+        f"{len(closes)} / {n}",
+        "-" if ever is None else f"{sum(c.grasped for c in closes)}",
+        "-" if ever is None else f"{ever}",
+        spread(col("along")),
+        spread(col("across")),
+        spread(col("height")),
+        median(col("pushed"), 1000),
+        median(col("step"), 1),
+    ]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("checkpoints", nargs="+", help="checkpoints of policies for one task")
+    parser.add_argument("--rollouts", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--demos", type=int, default=200, help="training episodes read per checkpoint")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="checkpoints rolled out at once, one a process"
+    )
+    parser.add_argument("--quick", action="store_true", help="3 rollouts and 10 demos a checkpoint")
+    args = parser.parse_args()
+    rollouts, demos = (3, 10) if args.quick else (args.rollouts, args.demos)
+    jobs = [(path, rollouts, args.seed, demos) for path in args.checkpoints]
+    if args.workers > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            watched = pool.starmap(watch_checkpoint, jobs)
+    else:
+        watched = [watch_checkpoint(*job) for job in jobs]
+    rows, results = [], {}
+    for path, w in zip(args.checkpoints, watched, strict=True):
+        name = run_label(path)
+        firsts = [Close(**c) for c in w["rollouts"] if c is not None]
+        shown_demos = [Close(**c) for c in w["demos"]]
+        rows.append(row(f"{name}: training demos", shown_demos, len(shown_demos), None))
+        rows.append(row(f"{name}: rollouts", firsts, len(w["rollouts"]), sum(w["ever"])))
+        key = name.split("/")[0]
+        n = len(w["rollouts"])
+        results[f"first_close_grasp_rate_{key}"] = sum(c.grasped for c in firsts) / n if n else math.nan
+    task = watched[0]["task"] if watched else "-"
+    obj = watched[0]["object"] if watched else "-"
+    header = [
+        "run",
+        "closed",
+        "first close grasped",
+        "ever grasped",
+        "along the closing axis, mm: median (10-90 %)",
+        "across it, mm",
+        "grip point above the centre, mm",
+        "median pushed, mm",
+        "median step",
+    ]
+    body = (
+        f"Task `{task}`, object `{obj}`. {rollouts} rollouts a checkpoint, seed {args.seed}; the first "
+        f"{demos} training episodes of each checkpoint's data beside its rollouts. Offsets are the object's "
+        "centre in the gripper's frame at the first closing step. The demo rows read recorded "
+        "states (nothing is stepped, so no grasp is judged there; every kept demo succeeded). "
+        "The checkpoints "
+        f"(with `--rollouts {rollouts} --seed {args.seed} --demos {demos}`):\n\n"
+        + "".join(f"- `{shown(p)}`\n" for p in args.checkpoints)
+        + "\n"
+        + table(header, rows)
+    )
+    report(
+        "grasp_error",
+        "Where the gripper first closes on the object it should grasp",
+        body,
+        results,
+        args.quick,
+    )
+
+
+if __name__ == "__main__":
+    main()
