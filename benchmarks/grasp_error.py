@@ -14,6 +14,8 @@ command closes (the command > 0), the script reads the object's centre in the gr
 - across: the other horizontal axis of the hand (what the finger pads' width forgives);
 - height: the grip point above the object's centre, in the world's z;
 - pushed: how far the object has moved on the table since the episode began (the approach shoved it);
+- follows: the slope of the grip point's world x (and y) at the first close on the object's starting x
+  (y) over the rollouts: 1 when the gripper goes wherever the object is, 0 when it closes at one place;
 
 and whether that first close ends in the grasp signal before the gripper reopens, and whether the rollout
 ever grasps. The same is read from the checkpoint's own training data (rebuilt from its config: the cache
@@ -53,6 +55,8 @@ class Close:
     height: float
     pushed: float
     step: int
+    grip_xy: tuple[float, float]  # the grip point on the table's plane (world frame)
+    start_xy: tuple[float, float]  # the object's position when the episode began
     grasped: bool = False  # the grasp signal came on before the gripper reopened
 
 
@@ -67,6 +71,8 @@ def close_at(env, arm: str, obj: str, start_xy: np.ndarray, step: int) -> Close:
         height=float(T[2, 3] - p[2]),
         pushed=float(np.linalg.norm(p[:2] - start_xy)),
         step=step,
+        grip_xy=(float(T[0, 3]), float(T[1, 3])),
+        start_xy=(float(start_xy[0]), float(start_xy[1])),
     )
 
 
@@ -152,6 +158,16 @@ def spread(values: list[float]) -> str:
     return f"{mid:+.0f} ({lo:+.0f} .. {hi:+.0f})"
 
 
+def follows(closes: list[Close], axis: int) -> str:
+    """The slope of where the gripper closes on where the object started, along one world axis: 1 when the
+    gripper goes wherever the object is, 0 when it closes at one place whatever the scene."""
+    if len(closes) < 3:
+        return "-"
+    start = np.array([c.start_xy[axis] for c in closes])
+    grip = np.array([c.grip_xy[axis] for c in closes])
+    return f"{np.polyfit(start, grip, 1)[0]:.2f}" if start.std() > 0 else "-"
+
+
 def row(name: str, closes: list[Close], n: int, ever: int | None) -> list[str]:
     """`ever` None: a row of recorded demos, where nothing is stepped, so no grasp is judged."""
     col = lambda k: [getattr(c, k) for c in closes]
@@ -165,6 +181,8 @@ def row(name: str, closes: list[Close], n: int, ever: int | None) -> list[str]:
         spread(col("height")),
         median(col("pushed"), 1000),
         median(col("step"), 1),
+        follows(closes, 0),
+        follows(closes, 1),
     ]
 
 
@@ -212,13 +230,17 @@ def main() -> None:
         "grip point above the centre, mm",
         "median pushed, mm",
         "median step",
+        "follows the object in x",
+        "in y",
     ]
     body = (
         f"Task `{task}`, object `{obj}`. {rollouts} rollouts a checkpoint, seed {args.seed}; the first "
         f"{demos} training episodes of each checkpoint's data beside its rollouts. Offsets are the object's "
         "centre in the gripper's frame at the first closing step. The demo rows read recorded "
-        "states (nothing is stepped, so no grasp is judged there; every kept demo succeeded). "
-        "The checkpoints "
+        'states (nothing is stepped, so no grasp is judged there; every kept demo succeeded). "Follows '
+        "the object\": the slope of the grip point's world x (y) at the first close on the object's x (y) "
+        "when the episode began (1: the gripper goes where the object is; 0: it closes at one place "
+        "whatever the scene). The checkpoints "
         f"(with `--rollouts {rollouts} --seed {args.seed} --demos {demos}`):\n\n"
         + "".join(f"- `{shown(p)}`\n" for p in args.checkpoints)
         + "\n"
