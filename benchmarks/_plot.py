@@ -131,6 +131,61 @@ def line_chart(
     return _save(img, name)
 
 
+GREY = (170, 170, 170)
+
+
+def scatter_panels(
+    name: str,
+    title: str,
+    panels: Sequence[tuple[str, Sequence[tuple[float, float, int | None]]]],
+    span: float,
+    axes: tuple[str, str],
+    note: str = "",
+    ring: float | None = None,
+) -> Path:
+    """Side-by-side square panels of points (x, y, colour index; None draws grey), each axis from -span
+    to +span, a cross at the origin and, given `ring`, a circle of that radius around it; one row of up to
+    four panels per line. Writes docs/images/<name>.png atomically."""
+    font, small = ImageFont.load_default(size=15), ImageFont.load_default(size=13)
+    size, pad, top = 230, 34, 56
+    cols = min(4, max(1, len(panels)))
+    lines = math.ceil(len(panels) / cols)
+    texts = [font.getlength(title), small.getlength(note), small.getlength(f"x: {axes[0]}; y: {axes[1]}")]
+    width = max(12 + cols * (size + pad + 12), 24 + int(max(texts)))
+    height = top + lines * (size + 60) + (24 if note else 4)
+    img = Image.new("RGB", (width, height), "white")
+    draw = ImageDraw.Draw(img)
+    draw.text((12, 12), title, fill="black", font=font)
+    draw.text((12, 30), f"x: {axes[0]}; y: {axes[1]}", fill=(60, 60, 60), font=small)
+    for i, (label, points) in enumerate(panels):
+        x0 = 12 + pad + (i % cols) * (size + pad + 12)
+        y0 = top + 20 + (i // cols) * (size + 60)
+
+        def at(x: float, y: float, x0=x0, y0=y0) -> tuple[float, float]:
+            clip = lambda v: max(-span, min(span, v))
+            return x0 + (clip(x) + span) / (2 * span) * size, y0 + (span - clip(y)) / (2 * span) * size
+
+        draw.text((x0, y0 - 18), label, fill="black", font=small)
+        draw.rectangle((x0, y0, x0 + size, y0 + size), outline=(120, 120, 120))
+        cx, cy = at(0.0, 0.0)
+        draw.line((x0, cy, x0 + size, cy), fill=(225, 225, 225))
+        draw.line((cx, y0, cx, y0 + size), fill=(225, 225, 225))
+        if ring:
+            r = ring / (2 * span) * size
+            draw.ellipse((cx - r, cy - r, cx + r, cy + r), outline=(120, 120, 120))
+        for x, y, colour_index in points:
+            colour = GREY if colour_index is None else PALETTE[colour_index % len(PALETTE)]
+            px, py = at(x, y)
+            draw.ellipse((px - 3, py - 3, px + 3, py + 3), fill=colour)
+        draw.text((x0, y0 + size + 4), f"{-span:g}", fill=(90, 90, 90), font=small)
+        draw.text((x0 + size - 20, y0 + size + 4), f"{span:g}", fill=(90, 90, 90), font=small)
+        draw.text((x0 - pad + 2, y0 + 2), f"{span:g}", fill=(90, 90, 90), font=small)
+        draw.text((x0 - pad + 2, y0 + size - 14), f"{-span:g}", fill=(90, 90, 90), font=small)
+    if note:
+        draw.text((12, height - 22), note, fill=(90, 90, 90), font=small)
+    return _save(img, name)
+
+
 def _save(img: Image.Image, name: str) -> Path:
     """docs/images/<name>.png, written whole or not at all."""
     IMAGES.mkdir(parents=True, exist_ok=True)

@@ -35,6 +35,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from _plot import scatter_panels
 from _report import report, table
 from _runs import median, run_label, shown
 
@@ -44,6 +45,7 @@ from rocoda_torch.eval.rollout import grasp_target
 from rocoda_torch.eval.train import build_dataset, load_checkpoint
 from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import make_task
+from rocoda_torch.sim.tasks.coffee import POD_RADIUS
 
 
 @dataclass
@@ -197,7 +199,9 @@ def main() -> None:
     parser.add_argument(
         "--workers", type=int, default=1, help="checkpoints rolled out at once, one a process"
     )
-    parser.add_argument("--quick", action="store_true", help="3 rollouts and 10 demos a checkpoint")
+    parser.add_argument(
+        "--quick", action="store_true", help="3 rollouts and 10 demos a checkpoint (no picture)"
+    )
     args = parser.parse_args()
     rollouts, demos = (3, 10) if args.quick else (args.rollouts, args.demos)
     jobs = [(path, rollouts, args.seed, demos) for path in args.checkpoints]
@@ -246,6 +250,27 @@ def main() -> None:
         + "\n"
         + table(header, rows)
     )
+    if not args.quick:  # a quick run must not replace the picture the docs show
+        ring = POD_RADIUS if task == "coffee" else None
+        panels = []
+        for path, w in zip(args.checkpoints, watched, strict=True):
+            demo_points = [(c["across"] * 1000, c["along"] * 1000, None) for c in w["demos"]]
+            rollout_points = [
+                (c["across"] * 1000, c["along"] * 1000, 2 if c["grasped"] else 3)
+                for c in w["rollouts"]
+                if c is not None
+            ]
+            panels.append((run_label(path).split("-")[0], demo_points + rollout_points))
+        scatter_panels(
+            "grasp_error",
+            f"{task}: the {obj}'s centre in the gripper's frame at the first close",
+            panels,
+            span=60,
+            axes=("across the closing axis (mm)", "along it (mm)"),
+            note="grey: training demos; green: rollouts whose first close grasped; red: the others"
+            + ("; circle: the pod's radius" if ring else ""),
+            ring=ring * 1000 if ring else None,
+        )
     report(
         "grasp_error",
         "Where the gripper first closes on the object it should grasp",
