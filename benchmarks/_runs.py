@@ -24,3 +24,23 @@ def shown(path: str) -> str:
 def median(values: list[float], scale: float, digits: int = 1) -> str:
     """The median of `values` times `scale`, as text; '-' for none."""
     return f"{np.median(values) * scale:.{digits}f}" if values else "-"
+
+
+def checkpoint_arguments(parser) -> None:
+    """The options of a script that rolls out checkpoints: --rollouts, --seed, --workers."""
+    parser.add_argument("--rollouts", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument(
+        "--workers", type=int, default=1, help="checkpoints rolled out at once, one a process"
+    )
+
+
+def per_checkpoint(fn, jobs: list[tuple], workers: int) -> list:
+    """`fn(*job)` for every job, in `workers` spawned processes when more than one (fn returns plain
+    values, so that a worker can hand them back)."""
+    if workers <= 1:
+        return [fn(*job) for job in jobs]
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        return pool.starmap(fn, jobs)

@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from _plot import scatter_panels
 from _report import report, table
-from _runs import median, run_label, shown
+from _runs import checkpoint_arguments, median, per_checkpoint, run_label, shown
 
 from rocoda_torch.eval.config import TrainConfig
 from rocoda_torch.eval.evaluate import checkpoint_rollouts
@@ -193,25 +193,15 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("checkpoints", nargs="+", help="checkpoints of policies for one task")
-    parser.add_argument("--rollouts", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=1000)
+    checkpoint_arguments(parser)
     parser.add_argument("--demos", type=int, default=200, help="training episodes read per checkpoint")
-    parser.add_argument(
-        "--workers", type=int, default=1, help="checkpoints rolled out at once, one a process"
-    )
     parser.add_argument(
         "--quick", action="store_true", help="3 rollouts and 10 demos a checkpoint (no picture)"
     )
     args = parser.parse_args()
     rollouts, demos = (3, 10) if args.quick else (args.rollouts, args.demos)
     jobs = [(path, rollouts, args.seed, demos) for path in args.checkpoints]
-    if args.workers > 1:
-        import multiprocessing
-
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            watched = pool.starmap(watch_checkpoint, jobs)
-    else:
-        watched = [watch_checkpoint(*job) for job in jobs]
+    watched = per_checkpoint(watch_checkpoint, jobs, args.workers)
     rows, results = [], {}
     for path, w in zip(args.checkpoints, watched, strict=True):
         name = run_label(path)

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from _report import report, table
-from _runs import median, run_label, shown
+from _runs import checkpoint_arguments, median, per_checkpoint, run_label, shown
 
 from rocoda_torch.eval.evaluate import checkpoint_rollouts
 from rocoda_torch.eval.train import load_checkpoint
@@ -107,22 +107,12 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("checkpoints", nargs="+", help="three_piece_assembly checkpoints")
-    parser.add_argument("--rollouts", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=1000)
-    parser.add_argument(
-        "--workers", type=int, default=1, help="checkpoints rolled out at once, one a process"
-    )
+    checkpoint_arguments(parser)
     parser.add_argument("--quick", action="store_true", help="3 rollouts of 100 steps each")
     args = parser.parse_args()
     rollouts, horizon = (3, 100) if args.quick else (args.rollouts, None)
     jobs = [(path, rollouts, args.seed, horizon) for path in args.checkpoints]
-    if args.workers > 1:
-        import multiprocessing
-
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            watched = pool.starmap(watch_checkpoint, jobs)
-    else:
-        watched = [watch_checkpoint(*job) for job in jobs]
+    watched = per_checkpoint(watch_checkpoint, jobs, args.workers)
     rows, results = [], {}
     for path, (n, pieces) in zip(args.checkpoints, watched, strict=True):
         name = run_label(path)
