@@ -55,16 +55,18 @@ def table(header: list[str], rows: list[list[object]]) -> str:
     return "\n".join([fmt(cells[0]), sep] + [fmt(r) for r in cells[1:]])
 
 
-def report(script: str, title: str, body: str, results: dict[str, float], quick: bool) -> None:
-    """Print the table, write it to docs/benchmarks/<script>.md (a quick run to <script>.quick.md, which
-    git ignores: checking a change must not replace the full measurement the docs cite), end with RESULT
-    lines."""
+def report(
+    script: str, title: str, body: str, results: dict[str, float], quick: bool, page: str | None = None
+) -> None:
+    """Print the table, write it to docs/benchmarks/<page or script>.md (a quick run to <...>.quick.md,
+    which git ignores: checking a change must not replace the full measurement the docs cite), end with
+    RESULT lines."""
     mode = "quick run (--quick)" if quick else "full run"
     rerun = f"Regenerate with `python benchmarks/{script}.py{' --quick' if quick else ''}`."
     text = f"# {title}\n\nMeasured on: {machine()}; {mode}.\n{rerun}\n\n{body}\n"
     print(text)
     DOCS.mkdir(parents=True, exist_ok=True)
-    out = DOCS / f"{script}{'.quick' if quick else ''}.md"
+    out = DOCS / f"{page or script}{'.quick' if quick else ''}.md"
     tmp = DOCS / f".{out.name}.partial"
     tmp.write_text(text)
     os.replace(tmp, out)
