@@ -218,6 +218,13 @@ TABLES["offsets_coffee_lowdim"] = {
     },
     "row_policy": {"200_offsets": {"object_offsets": True}, "1000_offsets": {"object_offsets": True}},
 }
+# The same token on stack_three, whose plain rows are scaling_lowdim's (200_plain there).
+TABLES["offsets_lowdim"] = {
+    **TABLES["offsets_coffee_lowdim"],
+    "task": "stack_three",
+    "rows": {"200_plain": [se3(200)], "200_offsets": [se3(200)]},
+    "row_policy": {"200_offsets": {"object_offsets": True}},
+}
 
 # Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half
 # of 50 in-distribution rollouts (the bar; lerobot's ACT: 18 of 30 on the same kind of data).
