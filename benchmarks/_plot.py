@@ -142,10 +142,12 @@ def scatter_panels(
     axes: tuple[str, str],
     note: str = "",
     ring: float | None = None,
+    square: float | None = None,
 ) -> Path:
     """Side-by-side square panels of points (x, y, colour index; None draws grey), each axis from -span
-    to +span, a cross at the origin and, given `ring`, a circle of that radius around it; one row of up to
-    four panels per line. Writes docs/images/<name>.png atomically."""
+    to +span, a cross at the origin and, given `ring` (`square`), a circle of that radius (a square of that
+    half width) around it; one row of up to four panels per line. Writes docs/images/<name>.png
+    atomically."""
     font, small = ImageFont.load_default(size=15), ImageFont.load_default(size=13)
     size, pad, top = 230, 34, 56
     cols = min(4, max(1, len(panels)))
@@ -173,6 +175,9 @@ def scatter_panels(
         if ring:
             r = ring / (2 * span) * size
             draw.ellipse((cx - r, cy - r, cx + r, cy + r), outline=(120, 120, 120))
+        if square:
+            h = square / (2 * span) * size
+            draw.rectangle((cx - h, cy - h, cx + h, cy + h), outline=(120, 120, 120))
         for x, y, colour_index in points:
             colour = GREY if colour_index is None else PALETTE[colour_index % len(PALETTE)]
             px, py = at(x, y)

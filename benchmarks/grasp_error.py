@@ -3,6 +3,7 @@ trained on close: the measurement behind "the grasp rate does not rise with the 
 subtask rates cannot explain.
 
     python benchmarks/grasp_error.py CKPT [CKPT ...] [--rollouts 20] [--seed 1000] [--demos 200]
+        [--page grasp_error]
 
 Each checkpoint (e.g. a `paper_tables.py` run's last `checkpoints/step_*.pt`) is rolled out as `rocoda eval`
 does, on the same initial scenes for the same `--seed` (`paper_tables.py` evaluates training seed S with
@@ -20,8 +21,8 @@ command closes (the command > 0), the script reads the object's centre in the gr
 and whether that first close ends in the grasp signal before the gripper reopens, and whether the rollout
 ever grasps. The same is read from the checkpoint's own training data (rebuilt from its config: the cache
 serves it), in the first `--demos` episodes, from the recorded state after each one's first closing action,
-so the rollouts' errors stand next to the spread the policy was shown. Nothing in the run folders is
-written.
+so the rollouts' errors stand next to the spread the policy was shown. The table goes to
+docs/benchmarks/PAGE.md and the picture to docs/images/PAGE.png; nothing in the run folders is written.
 """
 
 from __future__ import annotations
@@ -37,13 +38,19 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from _plot import scatter_panels
 from _report import report, table
-from _runs import checkpoint_arguments, median, per_checkpoint, run_label, shown
+from _runs import (
+    checkpoint_arguments,
+    gripper_column,
+    median,
+    per_checkpoint,
+    run_label,
+    shown,
+    training_episodes,
+)
 
-from rocoda_torch.eval.config import TrainConfig
 from rocoda_torch.eval.evaluate import checkpoint_rollouts
 from rocoda_torch.eval.rollout import grasp_target
-from rocoda_torch.eval.train import build_dataset, load_checkpoint
-from rocoda_torch.sim.task_env import TaskEnv
+from rocoda_torch.eval.train import load_checkpoint
 from rocoda_torch.sim.tasks import make_task
 from rocoda_torch.sim.tasks.coffee import POD_RADIUS
 
@@ -112,14 +119,11 @@ class GraspWatch:
 
 def demo_closes(ckpt: dict, count: int) -> list[Close]:
     """The first close of each of the first `count` training episodes of the checkpoint's data."""
-    info = ckpt["data"]
-    cfg = TrainConfig.from_dict(ckpt["train_config"], where="<checkpoint>")
-    episodes = build_dataset(cfg, progress=False).episodes
-    env = TaskEnv(make_task(info["task"], **info["task_config"]), action_kind=info["action_kind"])
+    env, episodes = training_episodes(ckpt, count)
     arm, _, obj = grasp_target(env.task)
-    col = list(env.arms).index(arm) * env.dims_per_arm + env.dims_per_arm - 1
+    col = gripper_column(env, arm)
     closes = []
-    for e in list(episodes)[:count]:
+    for e in episodes:
         shut = np.flatnonzero(e.actions[:, col] > 0)
         if not len(shut) or shut[0] + 1 >= len(e):
             continue
@@ -198,6 +202,12 @@ def main() -> None:
     parser.add_argument(
         "--quick", action="store_true", help="3 rollouts and 10 demos a checkpoint (no picture)"
     )
+    parser.add_argument(
+        "--page",
+        default="grasp_error",
+        help="the report's name: docs/benchmarks/PAGE.md and docs/images/PAGE.png (so that one set of "
+        "checkpoints does not replace another's)",
+    )
     args = parser.parse_args()
     rollouts, demos = (3, 10) if args.quick else (args.rollouts, args.demos)
     jobs = [(path, rollouts, args.seed, demos) for path in args.checkpoints]
@@ -209,7 +219,7 @@ def main() -> None:
         shown_demos = [Close(**c) for c in w["demos"]]
         rows.append(row(f"{name}: training demos", shown_demos, len(shown_demos), None))
         rows.append(row(f"{name}: rollouts", firsts, len(w["rollouts"]), sum(w["ever"])))
-        key = name.split("/")[0]
+        key = name.split("-")[0].replace("/", "_")  # <row>_seed<S>
         n = len(w["rollouts"])
         results[f"first_close_grasp_rate_{key}"] = sum(c.grasped for c in firsts) / n if n else math.nan
     task = watched[0]["task"] if watched else "-"
@@ -252,7 +262,7 @@ def main() -> None:
             ]
             panels.append((run_label(path).split("-")[0], demo_points + rollout_points))
         scatter_panels(
-            "grasp_error",
+            args.page,
             f"{task}: the {obj}'s centre in the gripper's frame at the first close",
             panels,
             span=60,
@@ -267,6 +277,7 @@ def main() -> None:
         body,
         results,
         args.quick,
+        page=args.page,
     )
 
 
