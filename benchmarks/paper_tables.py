@@ -204,7 +204,11 @@ TABLES["scaling_lowdim"] = {**TABLES["scaling"], "cameras": [], "profile": {"ste
 TABLES["scaling_coffee_lowdim"] = {**TABLES["scaling_coffee"], "cameras": [], "profile": {"steps": 6000}}
 # Not the paper's: the low-dim ACT with a token of the objects' positions relative to the end effector
 # (`object_offsets`), beside the same rows without it. On coffee the plain policy closes its gripper
-# where the pod is on average, not where it is (benchmarks/grasp_error.py; docs/results.md).
+# where the pod is on average, not where it is (benchmarks/grasp_error.py; docs/results.md). The frames
+# rows add a token of the gripper and each object in every object's frame (`object_frames`): with offsets
+# alone the pod is let go off the holder by an amount that follows the machine's pose.
+OFFSETS = {"object_offsets": True}
+FRAMES = {"object_offsets": True, "object_frames": True}
 TABLES["offsets_coffee_lowdim"] = {
     "task": "coffee",
     "cameras": [],
@@ -213,17 +217,24 @@ TABLES["offsets_coffee_lowdim"] = {
     "rows": {
         "200_plain": [se3(200)],
         "200_offsets": [se3(200)],
+        "200_frames": [se3(200)],
         "1000_plain": [se3(1000)],
         "1000_offsets": [se3(1000)],
+        "1000_frames": [se3(1000)],
     },
-    "row_policy": {"200_offsets": {"object_offsets": True}, "1000_offsets": {"object_offsets": True}},
+    "row_policy": {
+        "200_offsets": OFFSETS,
+        "200_frames": FRAMES,
+        "1000_offsets": OFFSETS,
+        "1000_frames": FRAMES,
+    },
 }
 # The same token on stack_three, whose plain rows are scaling_lowdim's (200_plain there).
 TABLES["offsets_lowdim"] = {
     **TABLES["offsets_coffee_lowdim"],
     "task": "stack_three",
     "rows": {"200_plain": [se3(200)], "200_offsets": [se3(200)]},
-    "row_policy": {"200_offsets": {"object_offsets": True}},
+    "row_policy": {"200_offsets": OFFSETS},
 }
 
 # Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half

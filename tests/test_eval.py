@@ -496,6 +496,48 @@ def test_object_offsets_token_holds_each_object_minus_the_gripper_as_the_simulat
     assert rebuilt.predict_chunk(batch).shape == (1, 8, 7)
 
 
+def test_object_frames_token_holds_the_gripper_and_each_object_in_every_objects_frame(tmp_path):
+    """`"object_frames": true`: the policy's extra token is, for every object's frame, the gripper and each
+    other object in that frame, read here from the physics' pose matrices at a recorded state where the
+    objects are turned (not from the observation it is computed from); trained with both derived tokens,
+    the checkpoint rebuilds them."""
+    from rocoda_torch.eval.act import FRAMES_KEY, object_frames
+
+    policy = {"name": "act", "chunk": 8, "d_model": 32, "ff_dim": 64, "heads": 2, "enc_layers": 1}
+    cfg = small_config(tmp_path, policy={**policy, "object_offsets": True, "object_frames": True})
+    summary = train(cfg, tmp_path / "run", progress=False)
+    ckpt = load_checkpoint(summary["checkpoint"])
+    pairs = [tuple(p) for p in ckpt["policy_config"]["object_frames"]]
+    env = TaskEnv(make_task("pick_place"))
+    n = len(env.objects)
+    assert len(pairs) == n * n  # per frame: the gripper and the n - 1 other objects
+    episode = build_dataset(cfg, progress=False).episodes[0]
+    t = len(episode) // 2
+    env.set_state(episode.states[t])
+    gripper = env.scene.eef_pose_matrix("robot0")[:3, 3]
+    physical, turned = [], []
+    for frame in env.objects:
+        T = env.scene.object_pose_matrix(frame)
+        turned.append(abs(T[0, 1]) > 0.05)
+        points = [gripper] + [env.scene.object_pose_matrix(o)[:3, 3] for o in env.objects if o != frame]
+        physical += [T[:3, :3].T @ (p - T[:3, 3]) for p in points]
+    assert sum(turned) >= 2  # frames turned about z: frames that are only shifted would prove little
+    obs = {k: np.asarray(v[t]) for k, v in episode.obs.items()}
+    assert np.allclose(object_frames(obs, pairs), np.concatenate(physical), atol=1e-6)
+    torch_obs = {k: torch.as_tensor(v) for k, v in obs.items()}
+    assert np.allclose(object_frames(torch_obs, pairs).numpy(), np.concatenate(physical), atol=1e-6)
+    std = ckpt["model"][f"normalizer.std__{FRAMES_KEY}"]
+    assert std.shape == (3 * n * n,) and torch.all(std > 0)
+    rebuilt = policy_from_checkpoint(ckpt)
+    assert rebuilt.object_frames == pairs and len(rebuilt.token_keys) == len(cfg_keys(ckpt)) + 2
+    batch = {"obs": {k: torch.as_tensor(v[None, None], dtype=torch.float32) for k, v in obs.items()}}
+    assert rebuilt.predict_chunk(batch).shape == (1, 8, 7)
+
+
+def cfg_keys(ckpt) -> list[str]:
+    return ckpt["policy_config"]["obs_keys"]
+
+
 def test_object_offsets_refuse_an_object_key_of_another_layout(tmp_path):
     """A file whose `object` observation is not the simulator's pose layout (robosuite's holds other
     observables) is refused, naming the demo, rather than read at the wrong columns."""

@@ -20,6 +20,12 @@ With `cameras=()` it is the low-dim variant (proprio and object poses as tokens)
 fills them in from `"object_offsets": true`). Normalised over the whole dataset, an object's start position
 varies little (a coffee pod carried 30 cm to the machine has a y spread four times its start range), and
 the policy then under-uses it: measured in docs/results.md.
+
+`object_frames`: extra input, one more token holding points in objects' own frames: every end effector and
+every other object, in each object's frame (pairs of a point, an `*_eef_pos` key or where another object's
+position starts in `object`, and where the frame object's pose starts; `"object_frames": true`). Where a
+piece is to go is fixed in its target's frame (the coffee pod in the machine's holder), so the token reaches
+the same value at every placement whatever the target's pose.
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ from torch.nn import functional as F
 from .policy import Normalizer, Policy
 
 OBJECT_KEY = "object"  # the objects' poses (per object: position, quaternion, inner joints)
-OFFSETS_KEY = "object_offsets"  # the derived token's normaliser key
+OFFSETS_KEY = "object_offsets"  # the derived tokens' normaliser keys
+FRAMES_KEY = "object_frames"
 
 
 class ConvBackbone(nn.Module):
@@ -150,19 +157,21 @@ class ACTPolicy(Policy):
         keypoint_tokens: str = "per_keypoint",
         obs_horizon: int = 1,
         object_offsets: Sequence[Sequence[Any]] = (),
+        object_frames: Sequence[Sequence[Any]] = (),
     ) -> None:
         super().__init__(obs_keys=obs_keys, cameras=cameras, chunk=chunk, obs_horizon=obs_horizon)
         if not obs_keys and not cameras:
             raise ValueError("ACTPolicy needs at least one low-dim key or camera")
         self.object_offsets = [(str(key), int(column)) for key, column in object_offsets]
-        if OFFSETS_KEY in obs_keys:
-            raise ValueError(f"the obs key {OFFSETS_KEY!r} is the name of ACT's derived offsets token")
-        if self.object_offsets:
-            missing = sorted(({OBJECT_KEY} | {k for k, _ in self.object_offsets}) - set(obs_keys))
-            if missing:
-                raise ValueError(
-                    f"object_offsets needs the obs keys {missing} (the policy has {list(obs_keys)})"
-                )
+        self.object_frames = [(_point(p), int(column)) for p, column in object_frames]
+        derived = {OFFSETS_KEY: self.object_offsets, FRAMES_KEY: self.object_frames}
+        for name, pairs in derived.items():
+            if name in obs_keys:
+                raise ValueError(f"the obs key {name!r} is the name of ACT's derived {name} token")
+            needed = {OBJECT_KEY} | {p for p, _ in pairs if isinstance(p, str)} if pairs else set()
+            if missing := sorted(needed - set(obs_keys)):
+                raise ValueError(f"{name} needs the obs keys {missing} (the policy has {list(obs_keys)})")
+        self.derived = {name: pairs for name, pairs in derived.items() if pairs}
         if backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {list(BACKBONES)}, got {backbone!r}")
         self._config = {
@@ -187,15 +196,15 @@ class ACTPolicy(Policy):
             "keypoint_tokens": keypoint_tokens,
             "obs_horizon": obs_horizon,
             "object_offsets": [list(pair) for pair in self.object_offsets],
+            "object_frames": [list(pair) for pair in self.object_frames],
         }
         self.action_dim = int(action_dim)
         self.latent_dim = latent_dim
         self.kl_weight = kl_weight
         dims = {**{k: int(obs_dims[k]) for k in obs_keys}, "actions": self.action_dim}
-        # The keys that become tokens: the observation keys, then the derived offsets.
-        self.token_keys = self.obs_keys + ((OFFSETS_KEY,) if self.object_offsets else ())
-        if self.object_offsets:
-            dims[OFFSETS_KEY] = 3 * len(self.object_offsets)
+        # The keys that become tokens: the observation keys, then the derived ones.
+        self.token_keys = self.obs_keys + tuple(self.derived)
+        dims |= {name: 3 * len(pairs) for name, pairs in self.derived.items()}
         self.normalizer = Normalizer(self.token_keys, dims)
 
         def layer_stack(n: int) -> nn.TransformerEncoder:
@@ -248,9 +257,10 @@ class ACTPolicy(Policy):
             if k not in obs:
                 raise KeyError(f"the batch has no observation {k!r} (it has {sorted(obs)})")
             out[k] = self.normalizer.normalize(k, obs[k][:, -1].float())
-        if self.object_offsets:
-            raw = object_offsets({k: obs[k][:, -1].float() for k in obs}, self.object_offsets)
-            out[OFFSETS_KEY] = self.normalizer.normalize(OFFSETS_KEY, raw)
+        if self.derived:
+            last = {k: obs[k][:, -1].float() for k in obs}
+            for name, pairs in self.derived.items():
+                out[name] = self.normalizer.normalize(name, DERIVED[name](last, pairs))
         return out
 
     def _context(self, batch: Mapping[str, Any], z: torch.Tensor) -> torch.Tensor:
@@ -320,11 +330,53 @@ def object_offsets(obs: Mapping[str, Any], pairs: Sequence[tuple[str, int]]):
     """(..., 3 * len(pairs)): for each (eef key, column), the object position at `column` of the `object`
     key minus that end effector's position (tensors or arrays, leading dimensions kept)."""
     parts = [obs[OBJECT_KEY][..., c : c + 3] - obs[key] for key, c in pairs]
-    if isinstance(parts[0], torch.Tensor):
-        return torch.cat(parts, -1)
+    return _array_module(parts[0]).concatenate(parts, -1)
+
+
+def object_frames(obs: Mapping[str, Any], pairs: Sequence[tuple[str | int, int]]):
+    """(..., 3 * len(pairs)): for each (point, frame column), the point (an end effector's position key,
+    or the column where an object's position starts in the `object` key) in the frame of the object whose
+    pose (position, then quaternion xyzw) starts at the frame column of `object`."""
+    poses = obs[OBJECT_KEY]
+    parts = []
+    for point, c in pairs:
+        p = obs[point] if isinstance(point, str) else poses[..., point : point + 3]
+        parts.append(_rotate_inverse(poses[..., c + 3 : c + 7], p - poses[..., c : c + 3]))
+    return _array_module(parts[0]).concatenate(parts, -1)
+
+
+DERIVED = {OFFSETS_KEY: object_offsets, FRAMES_KEY: object_frames}
+
+
+def _rotate_inverse(q_xyzw, v):
+    """v rotated by the inverse of the (normalised) quaternions q, xyzw, on numpy arrays or tensors."""
+    xp = _array_module(v)
+    q = q_xyzw / ((q_xyzw * q_xyzw).sum(-1) ** 0.5)[..., None]
+    u, w = -q[..., :3], q[..., 3:]  # the conjugate's vector part
+
+    def cross(a, b):
+        a0, a1, a2, b0, b1, b2 = a[..., 0], a[..., 1], a[..., 2], b[..., 0], b[..., 1], b[..., 2]
+        return xp.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), -1)
+
+    t = 2 * cross(u, v)
+    return v + w * t + cross(u, t)
+
+
+def _array_module(x):
+    if isinstance(x, torch.Tensor):
+        return torch
     import numpy as np
 
-    return np.concatenate(parts, -1)
+    return np
+
+
+def _point(p: Any) -> str | int:
+    # A point of `object_frames`: an end effector's position key, or an object's position column.
+    if isinstance(p, str):
+        return p
+    if isinstance(p, bool) or not isinstance(p, int):
+        raise ValueError(f"an object_frames point is an obs key or a column of 'object', got {p!r}")
+    return int(p)
 
 
 def _mod(key: str) -> str:
@@ -334,10 +386,13 @@ def _mod(key: str) -> str:
 
 __all__ = [
     "BACKBONES",
+    "DERIVED",
+    "FRAMES_KEY",
     "KEYPOINT_TOKENS",
     "OFFSETS_KEY",
     "ACTPolicy",
     "ConvBackbone",
     "KeypointBackbone",
+    "object_frames",
     "object_offsets",
 ]

@@ -1,5 +1,6 @@
-"""`"object_offsets": true` in a policy's config: which (end effector, object) position pairs the policy's
-offset token holds, and that token's normalisation statistics, both read from the training Dataset."""
+"""`"object_offsets": true` and `"object_frames": true` in a policy's config: which (point, object) pairs
+the policy's derived tokens hold, and those tokens' normalisation statistics, both read from the training
+Dataset."""
 
 from __future__ import annotations
 
@@ -8,22 +9,21 @@ from typing import Any
 import numpy as np
 import torch
 
-from .act import OBJECT_KEY, OFFSETS_KEY, object_offsets
+from .act import DERIVED, FRAMES_KEY, OBJECT_KEY, OFFSETS_KEY
 from .errors import ConfigError
 
 
-def resolve_object_offsets(dataset, where: str) -> list[list[Any]]:
-    """[[`<arm>_eef_pos`, column of an object's position in `object`], ...] for every arm and object.
-
-    The columns follow the simulator's layout of the `object` key (`object_obs_of`); that the dataset's
-    recorded key has this layout is checked on its first step, since files recorded by another framework
-    (robosuite's `object` concatenates its own observables) hold other values there."""
+def _object_columns(dataset, where: str, option: str) -> tuple[list[str], dict[str, int]]:
+    """(arms, object -> where its pose starts in the `object` key), after checking that the dataset has
+    the keys and that its `object` key has the simulator's layout (`object_obs_of`) on its first step:
+    files recorded by another framework (robosuite's `object` concatenates its own observables) hold
+    other values there."""
     keys = set(dataset.obs_keys)
     arms = list(dataset.meta.action_space.arms)
     needed = [OBJECT_KEY] + [f"{arm}_eef_pos" for arm in arms]
     if missing := [k for k in needed if k not in keys]:
         raise ConfigError(
-            f"{where}: policy option object_offsets needs the obs keys {missing} "
+            f"{where}: policy option {option} needs the obs keys {missing} "
             f"(the dataset serves {sorted(keys)})"
         )
     env = dataset._scene_env()
@@ -32,20 +32,42 @@ def resolve_object_offsets(dataset, where: str) -> list[list[Any]]:
     ours = env.object_obs_of(np.asarray(first.states[:1]))
     if recorded.shape != ours.shape or not np.allclose(recorded, ours, atol=1e-5):
         raise ConfigError(
-            f"{where}: policy option object_offsets: demo {first.name!r} of {dataset.where}: its "
+            f"{where}: policy option {option}: demo {first.name!r} of {dataset.where}: its "
             f"{OBJECT_KEY!r} observation is not the simulator's layout of object poses (position, "
             f"quaternion, inner joints per object; {ours.shape[-1]} values, the file has "
             f"{recorded.shape[-1]}), so the objects' positions in it are unknown"
         )
     columns = env.object_position_columns()
-    return [[f"{arm}_eef_pos", columns[name]] for arm in arms for name in env.objects]
+    return arms, {name: columns[name] for name in env.objects}
 
 
-def offset_stats(episodes, pairs: list[list[Any]]) -> dict[str, dict[str, torch.Tensor]]:
-    """Mean, std, min and max of the offsets over every step of `episodes` (as `compute_stats`)."""
-    keys = {OBJECT_KEY} | {k for k, _ in pairs}
+def resolve_object_offsets(dataset, where: str) -> list[list[Any]]:
+    """[[`<arm>_eef_pos`, column of an object's position in `object`], ...] for every arm and object."""
+    arms, columns = _object_columns(dataset, where, OFFSETS_KEY)
+    return [[f"{arm}_eef_pos", c] for arm in arms for c in columns.values()]
+
+
+def resolve_object_frames(dataset, where: str) -> list[list[Any]]:
+    """[[point, column of the frame object's pose in `object`], ...]: for every object's frame, every arm's
+    end effector (its position key) and every other object (its position's column)."""
+    arms, columns = _object_columns(dataset, where, FRAMES_KEY)
+    out = []
+    for name, frame in columns.items():
+        out += [[f"{arm}_eef_pos", frame] for arm in arms]
+        out += [[c, frame] for other, c in columns.items() if other != name]
+    return out
+
+
+RESOLVE = {OFFSETS_KEY: resolve_object_offsets, FRAMES_KEY: resolve_object_frames}
+
+
+def derived_stats(episodes, name: str, pairs: list[list[Any]]) -> dict[str, dict[str, torch.Tensor]]:
+    """Mean, std, min and max of the derived token `name` over every step of `episodes` (as
+    `compute_stats`)."""
+    keys = {OBJECT_KEY} | {p for p, _ in pairs if isinstance(p, str)}
+    fn = DERIVED[name]
     x = np.concatenate(
-        [object_offsets({k: np.asarray(e.obs[k], np.float64) for k in keys}, pairs) for e in episodes]
+        [fn({k: np.asarray(e.obs[k], np.float64) for k in keys}, [tuple(p) for p in pairs]) for e in episodes]
     )
     stats = {s: getattr(x, s)(axis=0) for s in ("mean", "std", "min", "max")}
-    return {OFFSETS_KEY: {s: torch.as_tensor(v, dtype=torch.float32) for s, v in stats.items()}}
+    return {name: {s: torch.as_tensor(v, dtype=torch.float32) for s, v in stats.items()}}

@@ -126,16 +126,17 @@ def build_policy(cfg: TrainConfig, dataset: AugmentedDemoDataset) -> Policy:
     cls = POLICIES[cfg.policy["name"]]
     dims = {k: int(dataset.stats[k]["mean"].numel()) for k in dataset.obs_keys}
     stats = dataset.stats
-    offsets = options.get("object_offsets")
-    if offsets is True:
-        from .offsets import offset_stats, resolve_object_offsets
+    for name in ("object_offsets", "object_frames"):  # derived tokens: pairs and stats from the data
+        wanted = options.get(name)
+        if wanted is True:
+            from .offsets import RESOLVE, derived_stats
 
-        options["object_offsets"] = resolve_object_offsets(dataset, cfg.where)
-        stats = {**stats, **offset_stats(dataset.episodes, options["object_offsets"])}
-    elif offsets in (False, None):
-        options.pop("object_offsets", None)
-    else:
-        raise ConfigError(f"{cfg.where}: policy option object_offsets must be true or false, got {offsets!r}")
+            options[name] = RESOLVE[name](dataset, cfg.where)
+            stats = {**stats, **derived_stats(dataset.episodes, name, options[name])}
+        elif wanted in (False, None):
+            options.pop(name, None)
+        else:
+            raise ConfigError(f"{cfg.where}: policy option {name} must be true or false, got {wanted!r}")
     try:
         policy = cls(
             obs_keys=list(dataset.obs_keys),
