@@ -26,6 +26,15 @@ def median(values: list[float], scale: float, digits: int = 1) -> str:
     return f"{np.median(values) * scale:.{digits}f}" if values else "-"
 
 
+def slope(x: list[float], y: list[float]) -> str:
+    """The least-squares slope of y on x, as a table cell ("-" under three points or with x constant): 1
+    when y goes wherever x is, 0 when y stays at one place whatever x."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if len(x) < 3 or x.std() == 0:
+        return "-"
+    return f"{np.polyfit(x, y, 1)[0]:.2f}"
+
+
 def checkpoint_arguments(parser) -> None:
     """The options of a script that rolls out checkpoints: --rollouts, --seed, --workers."""
     parser.add_argument("--rollouts", type=int, default=20)

@@ -45,6 +45,7 @@ from _runs import (
     per_checkpoint,
     run_label,
     shown,
+    slope,
     training_episodes,
 )
 
@@ -167,11 +168,7 @@ def spread(values: list[float]) -> str:
 def follows(closes: list[Close], axis: int) -> str:
     """The slope of where the gripper closes on where the object started, along one world axis: 1 when the
     gripper goes wherever the object is, 0 when it closes at one place whatever the scene."""
-    if len(closes) < 3:
-        return "-"
-    start = np.array([c.start_xy[axis] for c in closes])
-    grip = np.array([c.grip_xy[axis] for c in closes])
-    return f"{np.polyfit(start, grip, 1)[0]:.2f}" if start.std() > 0 else "-"
+    return slope([c.start_xy[axis] for c in closes], [c.grip_xy[axis] for c in closes])
 
 
 def row(name: str, closes: list[Close], n: int, ever: int | None) -> list[str]:

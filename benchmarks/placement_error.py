@@ -47,6 +47,7 @@ from _runs import (
     per_checkpoint,
     run_label,
     shown,
+    slope,
     training_episodes,
 )
 
@@ -168,6 +169,8 @@ class PieceWatch:
     let_go: tuple[float, float, float, float] | None = None  # the release nearest the seat
     let_go_opened: bool = False  # that release followed an opening command (not a slip)
     let_go_offset: tuple[float, float] | None = None  # that release's x, y from the seat (support frame)
+    let_go_world: tuple[float, float] | None = None  # the piece's world x, y there
+    seat_world: tuple[float, float] | None = None  # the seat's world x, y there
     holding: bool = False  # grasped, and the arm has touched it ever since
 
     def see(self, scene, signals: dict, opening: bool, pair: Pair) -> None:
@@ -185,6 +188,9 @@ class PieceWatch:
                 self.let_go, self.let_go_opened = error, opening
                 dx, dy = (in_frame(scene, piece, support) - where)[:2]
                 self.let_go_offset = (float(dx), float(dy))
+                T = scene.object_pose_matrix(support)
+                self.let_go_world = tuple(float(v) for v in scene.object_pose_matrix(piece)[:2, 3])
+                self.seat_world = tuple(float(v) for v in (T[:3, :3] @ where + T[:3, 3])[:2])
         if self.grasped and not self.holding and near and free and resting(scene, piece):
             self.set_down = True
             self.best = nearer(self.best, error)
@@ -277,6 +283,7 @@ def let_go_row(name: str, piece: str, ws: list[PieceWatch], seats: Seats) -> lis
         median([math.degrees(a) for a in tilt], 1),
         f"{sum(e < seats.tol_xy for e in xy)}",
         f"{sum(a < seats.jams[piece] for a in tilt)}",
+        " / ".join(slope([w.seat_world[k] for w in let], [w.let_go_world[k] for w in let]) for k in (0, 1)),
     ]
 
 
@@ -363,6 +370,7 @@ def main() -> None:
         "median tilt (deg)",
         f"x/y within {seats.tol_xy * 1000:.0f} mm",
         "tilted less than jams",
+        "release follows the seat: x / y",
     ]
     body = (
         f"{rollouts} rollouts a checkpoint, seed {args.seed}"
@@ -381,7 +389,10 @@ def main() -> None:
         "axes; tilted more than "
         + ", ".join(f"{math.degrees(a):.1f} deg ({p})" for p, a in seats.jams.items())
         + ", a piece is wider across than its socket and cannot go down into it until it straightens. "
-        "The last two columns count releases.\n\n" + table(let_go_header, let_go_rows)
+        "The two columns before the last count releases. The last: the least-squares slope of the "
+        "piece's world x (y) at the release on the seat's world x (y) there, over the episodes; 1 when "
+        "the hand goes wherever the seat is, below 1 when it lets go nearer where the seat is on "
+        "average.\n\n" + table(let_go_header, let_go_rows)
     )
     task = tasks[0]
     page = "placement_error" if task == "three_piece_assembly" else f"placement_error_{task}"
