@@ -4,6 +4,7 @@ on let go: the measurement behind "no row seats piece 1" and "the pod is carried
 inserted", which task success and the subtask rates cannot give.
 
     python benchmarks/placement_error.py CKPT [CKPT ...] [--rollouts 20] [--seed 1000] [--demos 200]
+        [--page PAGE]
 
 Each checkpoint (a policy trained on `three_piece_assembly` or `coffee`, e.g. a `paper_tables.py` run's
 last `checkpoints/step_*.pt`; all of one task) is rolled out as `rocoda eval` does, on the same initial
@@ -24,7 +25,9 @@ up axes). For each rollout it records:
   sits on the floor within 6 mm. A piece tilted past about 10 degrees is wider across than its socket.
 
 Rows are named by the run folder (`<row>/seed<S>-<digest>`). Nothing in the run folders is written. The
-tables go to docs/benchmarks/placement_error.md (three-piece assembly) or placement_error_<task>.md.
+tables go to docs/benchmarks/placement_error.md (three-piece assembly) or placement_error_<task>.md, and
+the picture of the releases to docs/images/ under the same name; `--page` names another, so that one set
+of checkpoints does not replace another's.
 """
 
 from __future__ import annotations
@@ -325,6 +328,11 @@ def main() -> None:
     checkpoint_arguments(parser)
     parser.add_argument("--demos", type=int, default=200, help="training episodes read per checkpoint")
     parser.add_argument("--quick", action="store_true", help="3 rollouts of 100 steps, 10 demos")
+    parser.add_argument(
+        "--page",
+        help="the report's name (docs/benchmarks/PAGE.md, docs/images/PAGE.png); by default "
+        "placement_error for three-piece assembly, placement_error_<task> otherwise",
+    )
     args = parser.parse_args()
     rollouts, horizon, demos = (3, 100, 10) if args.quick else (args.rollouts, None, args.demos)
     jobs = [(path, rollouts, args.seed, horizon, demos) for path in args.checkpoints]
@@ -395,7 +403,7 @@ def main() -> None:
         "average.\n\n" + table(let_go_header, let_go_rows)
     )
     task = tasks[0]
-    page = "placement_error" if task == "three_piece_assembly" else f"placement_error_{task}"
+    page = args.page or ("placement_error" if task == "three_piece_assembly" else f"placement_error_{task}")
     if not args.quick:  # a quick run must not replace the picture the docs show
         let_go_picture(page, seats, args.checkpoints, watched)
     report(
