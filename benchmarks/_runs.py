@@ -44,6 +44,29 @@ def checkpoint_arguments(parser) -> None:
     )
 
 
+EXECUTION_HELP = (
+    "how the policy's actions are executed; repeat to roll out each checkpoint under several: 'ensemble' "
+    "(ACT's temporal ensembling, k = 0.01: the default), 'ensemble:K' (weights exp(-K i), i = 0 for the "
+    "oldest prediction), 'every:N' (a chunk executed open loop, a new one every N steps), 'chunk' (a new "
+    "chunk when the last has run out)"
+)
+
+
+def parse_execution(spec: str) -> dict:
+    """An --execution value as `checkpoint_rollouts`' keyword arguments, or SystemExit naming the value."""
+    name, _, value = spec.partition(":")
+    try:
+        if name == "ensemble":
+            return {"temporal_ensemble": True, "ensemble_k": float(value) if value else 0.01}
+        if name == "every" and value:
+            return {"temporal_ensemble": False, "query_every": int(value)}
+        if name == "chunk" and not value:
+            return {"temporal_ensemble": False, "query_every": None}
+    except ValueError:
+        pass
+    raise SystemExit(f"--execution {spec!r}: expected 'ensemble', 'ensemble:K', 'every:N' or 'chunk'")
+
+
 def per_checkpoint(fn, jobs: list[tuple], workers: int) -> list:
     """`fn(*job)` for every job, in `workers` spawned processes when more than one (fn returns plain
     values, so that a worker can hand them back)."""

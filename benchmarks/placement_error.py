@@ -4,7 +4,7 @@ on let go: the measurement behind "no row seats piece 1" and "the pod is carried
 inserted", which task success and the subtask rates cannot give.
 
     python benchmarks/placement_error.py CKPT [CKPT ...] [--rollouts 20] [--seed 1000] [--demos 200]
-        [--page PAGE]
+        [--page PAGE] [--execution HOW ...]
 
 Each checkpoint (a policy trained on `three_piece_assembly` or `coffee`, e.g. a `paper_tables.py` run's
 last `checkpoints/step_*.pt`; all of one task) is rolled out as `rocoda eval` does, on the same initial
@@ -24,7 +24,9 @@ up axes). For each rollout it records:
   `insert_2`) asks for 4 mm, 4 mm and 0.1 rad; the pod fits its holder's cup within 4 mm of its centre and
   sits on the floor within 6 mm. A piece tilted past about 10 degrees is wider across than its socket.
 
-Rows are named by the run folder (`<row>/seed<S>-<digest>`). Nothing in the run folders is written. The
+Rows are named by the run folder (`<row>/seed<S>-<digest>`), and by how the actions were executed where
+`--execution` is given otherwise than ACT's ensembling (`ensemble:K`, `every:N`, `chunk`: each checkpoint is
+rolled out under each, on the same scenes). Nothing in the run folders is written. The
 tables go to docs/benchmarks/placement_error.md (three-piece assembly) or placement_error_<task>.md, and
 the picture of the releases to docs/images/ under the same name; `--page` names another, so that one set
 of checkpoints does not replace another's.
@@ -44,9 +46,11 @@ import numpy as np
 from _plot import scatter_panels
 from _report import report, table
 from _runs import (
+    EXECUTION_HELP,
     checkpoint_arguments,
     gripper_column,
     median,
+    parse_execution,
     per_checkpoint,
     run_label,
     shown,
@@ -232,10 +236,11 @@ def demo_watches(ckpt: dict, count: int, seats: Seats) -> list[dict[str, dict]]:
 
 
 def watch_checkpoint(
-    path: str, rollouts: int, seed: int, horizon: int | None, demos: int
+    path: str, rollouts: int, seed: int, horizon: int | None, demos: int, execution: str = "ensemble"
 ) -> tuple[str, int, dict, list]:
     """(task, rollouts run, rollout -> piece -> PieceWatch's fields, the same for the demos) of one
-    checkpoint (plain values, so that a worker process can hand them back)."""
+    checkpoint, its actions executed as `execution` (an --execution value) says (plain values, so that a
+    worker process can hand them back)."""
     ckpt = load_checkpoint(path)
     task = ckpt["data"]["task"]
     if task not in SEATS:
@@ -249,9 +254,11 @@ def watch_checkpoint(
         progress=False,
         record_frames=False,
         on_step=watch,
+        **parse_execution(execution),
     )
     pieces = {i: {p: asdict(w) for p, w in ws.items()} for i, ws in watch.pieces.items()}
-    return task, len(outcome.success), pieces, demo_watches(ckpt, demos, SEATS[task])
+    demo_pieces = demo_watches(ckpt, demos, SEATS[task]) if demos else []
+    return task, len(outcome.success), pieces, demo_pieces
 
 
 def rest_row(name: str, piece: str, ws: list[PieceWatch], seats: Seats) -> list[str]:
@@ -290,11 +297,20 @@ def let_go_row(name: str, piece: str, ws: list[PieceWatch], seats: Seats) -> lis
     ]
 
 
-def let_go_picture(page: str, seats: Seats, checkpoints: list[str], watched: list) -> None:
+EXECUTION_NOTE = (
+    "\nEach checkpoint is rolled out under every execution; a row's `[how]` names it where it is not ACT's "
+    "temporal ensembling with k = 0.01 (`ensemble:K`: weights exp(-K i), i = 0 for the oldest prediction; "
+    "`every:N`: the predicted chunk executed open loop, a new one every N steps; `chunk`: a new one when the "
+    "last has run out).\n"
+)
+
+
+def let_go_picture(page: str, seats: Seats, labels: list[str], watched: list) -> None:
     """docs/images/<page>.png: where each piece left the hand near its seat, x/y in the support's frame,
-    a panel a checkpoint and piece: the demos grey, the rollouts' opened releases green, slips red."""
+    a panel a (checkpoint, execution) and piece: the demos grey, the rollouts' opened releases green, slips
+    red."""
     panels = []
-    for path, (_, n, pieces, demo_pieces) in zip(checkpoints, watched, strict=True):
+    for name, (_, n, pieces, demo_pieces) in zip(labels, watched, strict=True):
         for piece, *_ in seats.pairs:
             points = [
                 (d[piece]["let_go_offset"][0] * 1000, d[piece]["let_go_offset"][1] * 1000, None)
@@ -306,7 +322,8 @@ def let_go_picture(page: str, seats: Seats, checkpoints: list[str], watched: lis
                 if w and w["let_go_offset"] is not None:
                     x, y = w["let_go_offset"]
                     points.append((x * 1000, y * 1000, 2 if w["let_go_opened"] else 3))
-            label = run_label(path).split("-")[0]
+            run, _, how = name.partition(" [")
+            label = run.split("-")[0] + (f" [{how}" if how else "")
             panels.append((label if len(seats.pairs) == 1 else f"{label}, {piece}", points))
     scatter_panels(
         page,
@@ -333,24 +350,40 @@ def main() -> None:
         help="the report's name (docs/benchmarks/PAGE.md, docs/images/PAGE.png); by default "
         "placement_error for three-piece assembly, placement_error_<task> otherwise",
     )
+    parser.add_argument("--execution", action="append", metavar="HOW", help=EXECUTION_HELP)
     args = parser.parse_args()
+    executions = args.execution or ["ensemble"]
+    for how in executions:
+        parse_execution(how)  # a bad value ends the run before any rollout
     rollouts, horizon, demos = (3, 100, 10) if args.quick else (args.rollouts, None, args.demos)
-    jobs = [(path, rollouts, args.seed, horizon, demos) for path in args.checkpoints]
+    # One row a (checkpoint, execution): the checkpoint's label, and the execution where it is not ACT's.
+    runs = [(path, how) for path in args.checkpoints for how in executions]
+    labels = [run_label(path) + ("" if how == "ensemble" else f" [{how}]") for path, how in runs]
+    # A checkpoint's demos are read once, with its first execution, and shared by its other rows.
+    jobs = [
+        (path, rollouts, args.seed, horizon, demos if how == executions[0] else 0, how) for path, how in runs
+    ]
     watched = per_checkpoint(watch_checkpoint, jobs, args.workers)
+    first = {path: w for (path, how), w in zip(runs, watched, strict=True) if how == executions[0]}
+    watched = [(*w[:3], first[path][3]) for (path, _), w in zip(runs, watched, strict=True)]
     tasks = sorted({task for task, *_ in watched})
     if len(tasks) > 1:
         raise SystemExit(f"the checkpoints are policies for several tasks {tasks}: give those of one")
     seats = SEATS[tasks[0]]
     rows, let_go_rows, results = [], [], {}
-    for path, (_, n, pieces, demo_pieces) in zip(args.checkpoints, watched, strict=True):
-        name = run_label(path)
+    for (_, how), name, (_, n, pieces, demo_pieces) in zip(runs, labels, watched, strict=True):
         for piece, *_ in seats.pairs:
             ws = [PieceWatch(**pieces[i][piece]) if i in pieces else PieceWatch() for i in range(n)]
             ds = [PieceWatch(**d[piece]) for d in demo_pieces]
-            for label, group in ((f"{name}: training demos", ds), (f"{name}: rollouts", ws)):
+            groups = [(f"{name}: rollouts", ws)]
+            if how == executions[0]:
+                groups.insert(0, (f"{name.split(' [')[0]}: training demos", ds))
+            for label, group in groups:
                 rows.append(rest_row(label, piece, group, seats))
                 let_go_rows.append(let_go_row(label, piece, group, seats))
-            key = f"{name.split('-')[0].replace('/', '_')}_{piece}"  # <row>_seed<S>_<piece>
+            # <row>_seed<S>[_<execution>]_<piece>
+            how = name.partition(" [")[2].rstrip("]").replace(":", "")
+            key = f"{name.split('-')[0].replace('/', '_')}{f'_{how}' if how else ''}_{piece}"
             best = [w.best for w in ws if w.best is not None]
             results[f"set_down_rate_{key}"] = len(best) / n if n else math.nan
             results[f"seated_pose_rate_{key}"] = sum(map(seats.seated, best)) / n if n else math.nan
@@ -384,8 +417,11 @@ def main() -> None:
         f"{rollouts} rollouts a checkpoint, seed {args.seed}"
         f"{f', {horizon} steps' if horizon else ''}; the first {demos} training episodes of each "
         "checkpoint's data beside its rollouts (recorded states: nothing is stepped). The checkpoints "
-        f"(with `--rollouts {rollouts} --seed {args.seed} --demos {demos}`):\n\n"
+        f"(with `--rollouts {rollouts} --seed {args.seed} --demos {demos}"
+        + "".join(f" --execution {how}" for how in executions if args.execution)
+        + "`):\n\n"
         + "".join(f"- `{shown(p)}`\n" for p in args.checkpoints)
+        + ("" if executions == ["ensemble"] else EXECUTION_NOTE)
         + f"\n## Where each piece comes to rest\n\nErrors are those of each episode's closest rest (free "
         f"of the arm, slower than {REST_SPEED * 100:.0f} cm/s) within {NEAR * 100:.0f} cm of the seat; "
         "the last three columns count episodes.\n\n"
@@ -405,7 +441,7 @@ def main() -> None:
     task = tasks[0]
     page = args.page or ("placement_error" if task == "three_piece_assembly" else f"placement_error_{task}")
     if not args.quick:  # a quick run must not replace the picture the docs show
-        let_go_picture(page, seats, args.checkpoints, watched)
+        let_go_picture(page, seats, labels, watched)
     report(
         "placement_error",
         f"{seats.title}: where each piece is let go and comes to rest against its {seats.what}",

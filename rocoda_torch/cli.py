@@ -108,6 +108,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="steps per rollout (default: the task's)",
     )
     evaluate.add_argument("--batch", type=_positive_int, default=10, metavar="B", help="rollouts in lockstep")
+    evaluate.add_argument(
+        "--ensemble-k",
+        type=float,
+        default=None,
+        metavar="K",
+        help="temporal ensembling's weights exp(-K i), i = 0 for the oldest prediction (default: ACT's 0.01)",
+    )
+    evaluate.add_argument(
+        "--no-ensemble",
+        action="store_true",
+        help="execute each predicted chunk open loop instead of ensembling a new chunk every step",
+    )
+    evaluate.add_argument(
+        "--query-every",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="with --no-ensemble: a new chunk every N steps (default: the chunk's length)",
+    )
     evaluate.add_argument("--out", default=None, metavar="DIR", help="where results go (default: the run)")
     evaluate.add_argument("--device", default="cpu")
     evaluate.add_argument("--quiet", action="store_true")
@@ -238,8 +257,17 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from .errors import UsageError
+    from .eval.ensemble import ACT_ENSEMBLE_K
     from .eval.evaluate import evaluate
 
+    if args.no_ensemble and args.ensemble_k is not None:
+        raise UsageError("--ensemble-k weights the ensembled predictions: it does not go with --no-ensemble")
+    if args.query_every is not None and not args.no_ensemble:
+        raise UsageError(
+            "--query-every sets how often a chunk is predicted when chunks run open loop: add --no-ensemble "
+            "(with ensembling a chunk is predicted every step)"
+        )
     summary = evaluate(
         args.checkpoint,
         rollouts=args.rollouts,
@@ -250,6 +278,9 @@ def _eval(args: argparse.Namespace) -> int:
         horizon=args.horizon,
         device=args.device,
         progress=not args.quiet,
+        temporal_ensemble=not args.no_ensemble,
+        ensemble_k=ACT_ENSEMBLE_K if args.ensemble_k is None else args.ensemble_k,
+        query_every=args.query_every,
     )
     print(json.dumps(summary, indent=2))
     print(f"RESULT success_rate={summary['success_rate']:.4f}")

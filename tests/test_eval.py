@@ -147,6 +147,32 @@ def test_eval_command_reports_a_success_rate_and_the_same_seed_gives_the_same_re
     assert set(outs[0]["signal_rates"]) == {"grasp", "place"}
 
 
+def test_eval_without_ensembling_writes_its_own_files_and_refuses_options_that_do_not_go_together(
+    trained, capsys
+):
+    run, _ = trained
+    ckpt = str(run / "checkpoints" / "step_0000040.pt")
+    base = ["eval", ckpt, "--rollouts", "2", "--batch", "2", "--horizon", "20", "--quiet", "--seed", "7"]
+    assert main([*base, "--no-ensemble", "--query-every", "2"]) == 0
+    assert "RESULT success_rate=" in capsys.readouterr().out
+    summary = json.loads((run / "eval_in_distribution_seed7_every2.json").read_text())
+    assert summary["execution"] == {"temporal_ensemble": False, "query_every": 2}
+    assert not (run / "eval_in_distribution_seed7.json").exists()  # the default evaluation's name is kept
+    assert main([*base, "--ensemble-k", "0.5"]) == 0
+    capsys.readouterr()
+    assert json.loads((run / "eval_in_distribution_seed7_k0.5.json").read_text())["execution"] == {
+        "temporal_ensemble": True,
+        "ensemble_k": 0.5,
+    }
+    assert main([*base, "--query-every", "2"]) != 0
+    assert "--query-every" in capsys.readouterr().err
+    assert main([*base, "--no-ensemble", "--ensemble-k", "0.5"]) != 0
+    assert "does not go with --no-ensemble" in capsys.readouterr().err
+    assert main([*base, "--no-ensemble", "--query-every", "9"]) != 0  # the chunk is 8
+    err = capsys.readouterr().err
+    assert "step_0000040.pt" in err and "chunk (8), got 9" in err
+
+
 class StillPolicy(ACTPolicy):
     """Holds the arm where it is with the gripper open: can never succeed."""
 
@@ -173,6 +199,71 @@ def test_rollouts_score_a_policy_that_does_nothing_as_failing_at_the_horizon():
     assert results.steps == [30, 30]
     assert results.env_steps == 60
     assert results.signals == {"grasp": [False, False], "place": [False, False]}
+
+
+class CountingPolicy(StillPolicy):
+    """StillPolicy that counts how often it is asked for a chunk."""
+
+    calls = 0
+
+    def predict_chunk(self, obs):
+        self.calls += 1
+        return super().predict_chunk(obs)
+
+
+def counting_policy() -> CountingPolicy:
+    return CountingPolicy(obs_keys=["robot0_eef_pos"], obs_dims={"robot0_eef_pos": 3}, action_dim=7, chunk=4)
+
+
+@pytest.mark.parametrize(
+    ("execution", "queries", "recorded"),
+    [
+        ({}, 12, {"temporal_ensemble": True, "ensemble_k": 0.01}),
+        ({"ensemble_k": -0.2}, 12, {"temporal_ensemble": True, "ensemble_k": -0.2}),
+        ({"temporal_ensemble": False}, 3, {"temporal_ensemble": False, "query_every": 4}),
+        ({"temporal_ensemble": False, "query_every": 1}, 12, {"temporal_ensemble": False, "query_every": 1}),
+        ({"temporal_ensemble": False, "query_every": 3}, 4, {"temporal_ensemble": False, "query_every": 3}),
+    ],
+)
+def test_the_policy_is_queried_as_the_execution_says_and_the_summary_says_how(execution, queries, recorded):
+    policy = counting_policy()
+    results = run_rollouts(
+        policy,
+        task="pick_place",
+        task_config={},
+        action_kind="delta_eef",
+        image_size=(64, 64),
+        num_rollouts=2,
+        horizon=12,
+        batch=2,
+        **execution,
+    )
+    assert policy.calls == queries  # one batch of two rollouts, 12 steps
+    assert results.summary()["execution"] == recorded
+
+
+@pytest.mark.parametrize(
+    ("execution", "message"),
+    [
+        ({"temporal_ensemble": False, "query_every": 5}, r"from 1 to the policy's chunk \(4\), got 5"),
+        ({"temporal_ensemble": False, "query_every": 0}, r"from 1 to the policy's chunk \(4\), got 0"),
+        ({"ensemble_k": math.nan}, "ensemble_k must be a finite number, got nan"),
+    ],
+)
+def test_an_execution_that_cannot_run_is_refused_before_any_rollout(execution, message):
+    policy = counting_policy()
+    with pytest.raises(ValueError, match=message):
+        run_rollouts(
+            policy,
+            task="pick_place",
+            task_config={},
+            action_kind="delta_eef",
+            image_size=(64, 64),
+            num_rollouts=1,
+            horizon=5,
+            **execution,
+        )
+    assert policy.calls == 0
 
 
 def test_on_step_sees_every_step_of_every_rollout_and_changes_nothing():

@@ -8,11 +8,13 @@ from collections import deque
 
 import torch
 
+ACT_ENSEMBLE_K = 0.01  # ACT's own
+
 
 class TemporalEnsembler:
     """Keeps the last `chunk` predictions of a batch of rollouts and returns this step's actions."""
 
-    def __init__(self, chunk: int, k: float = 0.01) -> None:
+    def __init__(self, chunk: int, k: float = ACT_ENSEMBLE_K) -> None:
         self.chunk = int(chunk)
         self.k = float(k)
         self.history: deque[torch.Tensor] = deque(maxlen=self.chunk)
@@ -33,4 +35,4 @@ class TemporalEnsembler:
         return (stacked * weights[None, :, None]).sum(1)
 
 
-__all__ = ["TemporalEnsembler"]
+__all__ = ["ACT_ENSEMBLE_K", "TemporalEnsembler"]

@@ -10,9 +10,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..errors import UsageError
 from .config import TrainConfig, build_transform
 from .device import resolve_device
-from .rollout import RolloutResults, run_rollouts, variant_configs
+from .ensemble import ACT_ENSEMBLE_K
+from .rollout import RolloutResults, check_execution, run_rollouts, variant_configs
 from .train import CheckpointError, load_checkpoint, policy_from_checkpoint
 
 
@@ -51,11 +53,14 @@ def checkpoint_rollouts(
     device: str = "cpu",
     progress: bool = True,
     temporal_ensemble: bool = True,
+    ensemble_k: float = ACT_ENSEMBLE_K,
+    query_every: int | None = None,
     record_frames: bool = True,
     on_step=None,
 ) -> tuple[dict[str, Any], RolloutResults]:
     """The checkpoint (as `load_checkpoint` returns it) and `rollouts` episodes of its policy in the
-    built-in task its data came from; nothing is written. `on_step` as `run_rollouts` takes it."""
+    built-in task its data came from; nothing is written. How actions are executed (`temporal_ensemble`,
+    `ensemble_k`, `query_every`) and `on_step` as `run_rollouts` takes them."""
     device = resolve_device(device, "--device")
     ckpt = load_checkpoint(checkpoint, map_location=device)
     info = ckpt["data"]
@@ -68,6 +73,10 @@ def checkpoint_rollouts(
     except ValueError as exc:
         raise CheckpointError(f"{checkpoint}: {exc}") from None
     policy = policy_from_checkpoint(ckpt, device)
+    try:
+        check_execution(policy.chunk, temporal_ensemble, ensemble_k, query_every)
+    except ValueError as exc:
+        raise UsageError(f"{checkpoint}: {exc}") from None
     bar = None
     if progress:
         from tqdm import tqdm
@@ -86,6 +95,8 @@ def checkpoint_rollouts(
         batch=batch,
         horizon=horizon,
         temporal_ensemble=temporal_ensemble,
+        ensemble_k=ensemble_k,
+        query_every=query_every,
         record_frames=record_frames,
         device=device,
         progress=bar.update if bar is not None else None,
@@ -108,9 +119,13 @@ def evaluate(
     device: str = "cpu",
     progress: bool = True,
     temporal_ensemble: bool = True,
+    ensemble_k: float = ACT_ENSEMBLE_K,
+    query_every: int | None = None,
 ) -> dict[str, Any]:
     """Run `rollouts` episodes; write `eval_<variant>_seed<seed>.json`, a strip of the first rollout's
-    frames (`.png`) and its GIF beside the checkpoint (or in `out_dir`); return the summary."""
+    frames (`.png`) and its GIF beside the checkpoint (or in `out_dir`); return the summary. Executed
+    otherwise than ACT's default (ensembling with k = 0.01), the names end in `_k<K>` or `_every<N>` (the
+    chunk executed open loop, a new one every N steps), so that the default evaluation is never replaced."""
     ckpt, results = checkpoint_rollouts(
         checkpoint,
         rollouts=rollouts,
@@ -121,6 +136,8 @@ def evaluate(
         device=device,
         progress=progress,
         temporal_ensemble=temporal_ensemble,
+        ensemble_k=ensemble_k,
+        query_every=query_every,
     )
     summary = {
         "checkpoint": str(checkpoint),
@@ -133,13 +150,20 @@ def evaluate(
     }
     out = Path(out_dir) if out_dir is not None else Path(checkpoint).parent.parent
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"eval_{variant}_seed{seed}"
+    stem = f"eval_{variant}_seed{seed}{execution_suffix(results.execution)}"
     _write_json(out / f"{stem}.json", summary)
     if results.frames:
         save_strip(results, out / f"{stem}.png")
         save_gif(results, out / f"{stem}.gif")
         summary["frames"] = str(out / f"{stem}.png")
     return summary
+
+
+def execution_suffix(execution: dict[str, Any]) -> str:
+    """'' for ACT's default execution, else what sets it apart, for file names."""
+    if not execution["temporal_ensemble"]:
+        return f"_every{execution['query_every']}"
+    return "" if execution["ensemble_k"] == ACT_ENSEMBLE_K else f"_k{execution['ensemble_k']:g}"
 
 
 def _write_json(path: Path, data: dict) -> None:

@@ -25,7 +25,7 @@ import torch
 from ..sim.mjcf import TEXTURES
 from ..sim.task_env import TaskEnv
 from ..sim.tasks import make_task
-from .ensemble import TemporalEnsembler
+from .ensemble import ACT_ENSEMBLE_K, TemporalEnsembler
 from .perturb import MissedGrasp
 from .policy import Policy
 
@@ -83,6 +83,9 @@ class RolloutResults:
     frames: list[np.ndarray] = field(default_factory=list)  # the first rollout's frames, first camera
     env_steps: int = 0
     seconds: float = 0.0
+    # How actions were executed: {"temporal_ensemble": True, "ensemble_k": k} or
+    # {"temporal_ensemble": False, "query_every": n} (a chunk executed open loop, a new one every n steps).
+    execution: dict[str, Any] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         n = len(self.success)
@@ -94,6 +97,8 @@ class RolloutResults:
             "mean_steps": float(np.mean(self.steps)) if n else math.nan,
             "rollout_steps_per_s": self.env_steps / self.seconds if self.seconds else math.nan,
         }
+        if self.execution:
+            out["execution"] = dict(self.execution)
         if self.perturbed:
             out["perturbed_rate"] = float(np.mean(self.perturbed))
             hit = [i for i, p in enumerate(self.perturbed) if p]
@@ -139,7 +144,7 @@ def run_rollouts(
     horizon: int | None = None,
     batch: int = 10,
     temporal_ensemble: bool = True,
-    ensemble_k: float = 0.01,
+    ensemble_k: float = ACT_ENSEMBLE_K,
     query_every: int | None = None,
     record_frames: bool = True,
     device: str | torch.device = "cpu",
@@ -154,8 +159,13 @@ def run_rollouts(
     scene)."""
     import time
 
+    query_every = check_execution(policy.chunk, temporal_ensemble, ensemble_k, query_every)
     configs = variant_configs(task, task_config, variant, num_rollouts)
-    out = RolloutResults()
+    out = RolloutResults(
+        execution={"temporal_ensemble": True, "ensemble_k": float(ensemble_k)}
+        if temporal_ensemble
+        else {"temporal_ensemble": False, "query_every": query_every}
+    )
     start = time.perf_counter()
     policy.eval()
     envs_by_config: dict[str, TaskEnv] = {}
@@ -176,7 +186,7 @@ def run_rollouts(
             horizon=horizon or envs[0].task.horizon,
             temporal_ensemble=temporal_ensemble,
             ensemble_k=ensemble_k,
-            query_every=query_every or policy.chunk,
+            query_every=query_every,
             record=record_frames and first == 0,
             device=torch.device(device),
             out=out,
@@ -189,6 +199,21 @@ def run_rollouts(
     for env in envs_by_config.values():
         env.scene.close()
     return out
+
+
+def check_execution(chunk: int, temporal_ensemble: bool, ensemble_k: float, query_every: int | None) -> int:
+    """How often the policy is queried (1 with temporal ensembling), or a ValueError naming the setting."""
+    if temporal_ensemble:
+        if not math.isfinite(ensemble_k):
+            raise ValueError(f"ensemble_k must be a finite number, got {ensemble_k!r}")
+        return 1
+    every = chunk if query_every is None else query_every
+    if isinstance(every, bool) or not isinstance(every, int) or not 1 <= every <= chunk:
+        raise ValueError(
+            f"query_every must be a whole number of steps from 1 to the policy's chunk ({chunk}), "
+            f"got {query_every!r}"
+        )
+    return every
 
 
 def _env_for(cache: dict, key: str, slot: int, task: str, config: dict, action_kind: str) -> TaskEnv:
