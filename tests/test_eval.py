@@ -173,6 +173,10 @@ def test_eval_without_ensembling_writes_its_own_files_and_refuses_options_that_d
     assert "step_0000040.pt" in err and "chunk (8), got 9" in err
 
 
+# The rollouts of the policies below: pick_place in its default scene, low-dim.
+PICK_PLACE = {"task": "pick_place", "task_config": {}, "action_kind": "delta_eef", "image_size": (64, 64)}
+
+
 class StillPolicy(ACTPolicy):
     """Holds the arm where it is with the gripper open: can never succeed."""
 
@@ -187,10 +191,7 @@ def test_rollouts_score_a_policy_that_does_nothing_as_failing_at_the_horizon():
     policy = StillPolicy(obs_keys=["robot0_eef_pos"], obs_dims={"robot0_eef_pos": 3}, action_dim=7, chunk=4)
     results = run_rollouts(
         policy,
-        task="pick_place",
-        task_config={},
-        action_kind="delta_eef",
-        image_size=(64, 64),
+        **PICK_PLACE,
         num_rollouts=2,
         horizon=30,
         batch=2,
@@ -229,10 +230,7 @@ def test_the_policy_is_queried_as_the_execution_says_and_the_summary_says_how(ex
     policy = counting_policy()
     results = run_rollouts(
         policy,
-        task="pick_place",
-        task_config={},
-        action_kind="delta_eef",
-        image_size=(64, 64),
+        **PICK_PLACE,
         num_rollouts=2,
         horizon=12,
         batch=2,
@@ -255,10 +253,7 @@ def test_an_execution_that_cannot_run_is_refused_before_any_rollout(execution, m
     with pytest.raises(ValueError, match=message):
         run_rollouts(
             policy,
-            task="pick_place",
-            task_config={},
-            action_kind="delta_eef",
-            image_size=(64, 64),
+            **PICK_PLACE,
             num_rollouts=1,
             horizon=5,
             **execution,
