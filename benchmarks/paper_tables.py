@@ -43,6 +43,7 @@ from rocoda_torch.eval.errors import ConfigError
 from rocoda_torch.eval.evaluate import evaluate
 from rocoda_torch.eval.train import train
 from rocoda_torch.sim.tasks import make_task
+from rocoda_torch.transforms import CausalResample
 
 ROOT = Path(__file__).resolve().parent.parent
 STORE = ROOT / "benchmarks" / "results" / "paper_tables.jsonl"
@@ -75,6 +76,11 @@ NOISE = {"name": "ProprioNoise", "std": 0.01}
 PERMUTE = {"name": "ChannelPermutation"}
 BLUR = {"name": "GaussianBlur"}
 CODA = {"name": "CausalResample", "mode": "online", "validate": False, "coherent": False}
+# The version of what CausalResample makes (its config's "output"): in the profile of every table with a
+# counterfactual row, so that rows trained on counterfactuals made before a fix (until 2026-12-21 a cube
+# let go at a phase's first step was taken out of the closed hand) are neither mixed with nor reused for
+# those made after.
+COUNTERFACTUALS = CausalResample().config()["output"]
 
 
 def se3(n: int | None = None) -> dict:
@@ -355,6 +361,8 @@ def table_profile(name: str, profile: dict, args) -> dict:
     entries = [t for r in spec["rows"].values() for t in r]
     if any(t["name"] == "CausalResample" and t.get("mode") != "online" for t in entries):
         p["causal"] = {"mode": "episode", "num_per_episode": CAUSAL[0]["num_per_episode"]}
+    if any(t["name"] == "CausalResample" for t in entries):
+        p["counterfactuals"] = COUNTERFACTUALS
     return p
 
 
@@ -426,12 +434,17 @@ def trained_twin(records: list[dict], table_name: str, row: str, seed: int, cfg,
     """A record whose run trained this very config to the end: the same (table, row, seed) under a
     profile that changed only the evaluation (e.g. a new variant), or another table's row with the same
     data, policy and steps (scaling_lowdim's 200_plain is main_lowdim's mimicgen). Training is
-    deterministic, so that checkpoint is evaluated instead of trained again; this one's own record first."""
+    deterministic, so that checkpoint is evaluated instead of trained again; this one's own record first.
+    A row with counterfactuals takes only a run whose counterfactuals were made as they are now (the same
+    config can have given other data before a fix to CausalResample)."""
     want = json.loads(json.dumps(cfg.to_dict()))  # as train() wrote it
+    counterfactual = any(t.get("name") == "CausalResample" for t in want.get("pipeline", []))
     own = [r for r in records if (r["table"], r["row"]) == (table_name, row)]
     others = [r for r in records if (r["table"], r["row"]) != (table_name, row)]
     for r in [*reversed(own), *reversed(others)]:
         if (r["seed"], r.get("device")) != (seed, device):
+            continue
+        if counterfactual and r["profile"].get("counterfactuals") != COUNTERFACTUALS:
             continue
         run = Path(r["run_dir"])
         try:

@@ -266,6 +266,47 @@ def test_resampled_objects_do_not_jump_inside_a_phase(stack, stack_cf):
         assert ep.provenance.source_demo == src.name
 
 
+def test_nothing_the_source_arm_touches_is_taken_out_of_its_hand(stack, stack_cf):
+    """A phase that begins at a release starts while the fingers still close on the cube: at every step
+    of every counterfactual, episode and online window alike, each cube the source's arm touches is touched
+    by the counterfactual's arm too, and the release is then where the source's is (contacts from plain
+    MuJoCo calls)."""
+    import mujoco
+
+    out, _ = stack_cf
+    env = make_env(stack)
+    m, d = env.model, mujoco.MjData(env.model)
+    ctrl = env.controllers["robot0"]
+    root = m.body_rootid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, ctrl.spec.hand)]
+    held_steps = 0
+    for ep in out:
+        src = np.asarray(stack[ep.provenance.source_demo].states)
+        for t, state in enumerate(np.asarray(ep.states)):
+            held = {b for _, b in _arm_object_contacts(m, d, src[t], root)}
+            assert held <= {b for _, b in _arm_object_contacts(m, d, state, root)}, (ep.name, t)
+            held_steps += bool(held)
+    assert held_steps > len(out) * 40  # each episode holds its two cubes for tens of steps
+    # Online windows from the first opening command on (the phase after it; the first frames still hold
+    # the green cube): every frame keeps what the source's arm holds, and the pair is still resampled in
+    # windows that start once the fingers are off it.
+    cr = CausalResample(mode="online").prepare(stack)
+    demo = stack[0]
+    closed = demo.actions[:, -1] > 0
+    release = int(np.flatnonzero(closed[:-1] & ~closed[1:])[0]) + 1
+    assert _arm_object_contacts(m, d, np.asarray(demo.states)[release], root)
+    later = list(range(release + 12, release + 16))
+    assert any(
+        not np.array_equal(cr.sample(demo.name, later, seed=0, epoch=0, index=k), demo.states[later])
+        for k in range(6)
+    )
+    frames = list(range(release, release + 4))
+    for k in range(6):
+        states = cr.sample(demo.name, frames, seed=0, epoch=0, index=k)
+        for f, state in zip(frames, states, strict=True):
+            held = {b for _, b in _arm_object_contacts(m, d, np.asarray(demo.states)[f], root)}
+            assert held <= {b for _, b in _arm_object_contacts(m, d, state, root)}, (k, f)
+
+
 SUBTASK_OF_PHASE = {0: "grasp_green", 1: "stack_green", 2: "grasp_blue"}
 
 

@@ -56,6 +56,9 @@ class Assignment:
     end: int
 
 
+# Why a donor's partition was not taken: some arm touches it at the rows it would cover.
+HELD = "held by an arm"
+
 # Where the gripper factorisation takes a finger opening from (see `CounterfactualSampler._opening`).
 GRIPPER_OPENINGS = ("same_phase", "any_phase", "range")
 
@@ -177,6 +180,7 @@ class CounterfactualSampler:
         self._fingers: dict[str, np.ndarray] = {}  # per arm: state columns of finger positions, velocities
         self._finger_span: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # per arm: fingers open, closed
         self._free: dict[str, dict[str, np.ndarray]] = {}
+        self._held_cache: dict[str, np.ndarray] = {}  # demo -> (T, entities): touched by an arm
         if gripper:
             for arm, spec in scene.arm_specs.items():
                 ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in spec.fingers]
@@ -191,16 +195,13 @@ class CounterfactualSampler:
                 )
                 self._finger_span[arm] = (opened, far)
             # Per source step: whether each arm touches an object (its finger opening then matters).
-            objects = np.array([e.kind == "object" for e in scene.entities] + [False])
+            objects = np.array([e.kind == "object" for e in scene.entities])
             for n in self.names:
-                touching = {arm: np.zeros(len(self.states[n]), dtype=bool) for arm in scene.arm_specs}
-                for t, state in enumerate(self.states[n]):
-                    pairs = scene.detect_contacts(state)
-                    for arm in scene.arm_specs:
-                        a = self._entity_index[arm]
-                        e1, e2 = pairs[:, 0].astype(int), pairs[:, 1].astype(int)
-                        touching[arm][t] = bool(np.any(((e1 == a) & objects[e2]) | ((e2 == a) & objects[e1])))
-                self._free[n] = {arm: ~v for arm, v in touching.items()}
+                contacts = self._arm_contacts(n)
+                self._held_cache[n] = contacts.any(axis=1)
+                self._free[n] = {
+                    arm: ~contacts[:, i][:, objects].any(axis=1) for i, arm in enumerate(scene.arm_specs)
+                }
         # Settling is checked once per (source segment, partition, donor), on the segment's first and last
         # frame with only that partition resampled: a pure function of its key, so caching it changes no
         # result, whatever the order of draws or the process.
@@ -305,7 +306,15 @@ class CounterfactualSampler:
                     self._fill(cf, parts, t, t + 1, rng, seg.phases, phase_tuples=key)
                 continue
             previous = self._fill(
-                cf, parts, seg.start, seg.end, rng, seg.phases, phase_tuples=key, prefer=previous
+                cf,
+                parts,
+                seg.start,
+                seg.end,
+                rng,
+                seg.phases,
+                phase_tuples=key,
+                prefer=previous,
+                partial=True,
             )
             self._fill_fingers(cf, seg.start, seg.end, rng, partial=True)
         return cf
@@ -398,10 +407,21 @@ class CounterfactualSampler:
         *,
         phase_tuples,
         prefer: dict[Partition, str] | None = None,
+        partial: bool = False,
     ) -> dict[Partition, str]:
         """Resample `partitions` over rows lo:hi of cf.states (in the given phase combinations), validating
-        against what is already there."""
-        labels = np.full(len(self.scene.entities) + 1, -1, dtype=np.int64)
+        against what is already there.
+
+        A partition is taken from a donor only at rows where no arm touches it, in the source and in the
+        donor: a phase that begins at a release starts while the fingers still hold what they let go (the
+        graphs count those contacts to the phase before), and replacing it there would take it out of a
+        closed hand. Where the source's arm touches it, it is not independent and is left as it is (no
+        draw); a donor whose arm touches it there is a rejected draw (`HELD`). `partial` (a whole
+        episode's segment): the donor then covers the longest run of free rows, the others keep the
+        source's states; otherwise (an item's window, whose frames must agree) every row must be free."""
+        # Per row, the partition each entity's state comes from (-1: the source); the last column is the
+        # world's.
+        labels = np.full((hi - lo, len(self.scene.entities) + 1), -1, dtype=np.int64)
         rows = cf.frames[lo:hi]
         chosen: dict[Partition, str] = {}
         order = rng.permutation(len(partitions))
@@ -413,6 +433,10 @@ class CounterfactualSampler:
                 candidates.remove(prefer[p])
                 candidates.insert(0, prefer[p])
             candidates = candidates[: self.max_draws]
+            members = [self._entity_index[e] for e in p]
+            free_in_source = ~self._held(cf.source)[rows][:, members].any(axis=1)
+            if not (free_in_source.any() if partial else free_in_source.all()):
+                continue  # the source's arm holds it here: it is not independent at these rows
             accepted = None
             for donor in candidates:
                 self.stats.draws[stat_key] += 1
@@ -420,20 +444,24 @@ class CounterfactualSampler:
                 if dframes is None:
                     self.stats.rejected[stat_key, "no matching phase"] += 1
                     continue
-                trial = cf.states[lo:hi].copy()
+                free = free_in_source & ~self._held(donor)[dframes][:, members].any(axis=1)
+                i, j = _longest_run(free) if partial else ((0, len(free)) if free.all() else (0, 0))
+                if i == j:
+                    self.stats.rejected[stat_key, HELD] += 1
+                    continue
+                trial = cf.states[lo + i : lo + j].copy()
                 idx = np.concatenate([self._slices[e] for e in sorted(p)])
-                trial[:, idx] = self.states[donor][dframes][:, idx]
+                trial[:, idx] = self.states[donor][dframes[i:j]][:, idx]
                 labels_k = labels.copy()
-                for e in p:
-                    labels_k[self._entity_index[e]] = k
-                verdict = self._validate(cf.source, rows, trial, labels_k, p, donor)
+                labels_k[i:j, members] = k
+                verdict = self._validate(cf.source, rows[i:j], trial, labels_k[i:j], p, donor)
                 if verdict.ok:
                     accepted = donor
-                    cf.states[lo:hi] = trial
+                    cf.states[lo + i : lo + j] = trial
                     labels = labels_k
                     for e in p:
                         if e in cf.origins:
-                            cf.origins[e][lo:hi] = [(donor, int(f)) for f in dframes]
+                            cf.origins[e][lo + i : lo + j] = [(donor, int(f)) for f in dframes[i:j]]
                     break
                 self.stats.rejected[stat_key, verdict.reason] += 1
             if accepted is None:
@@ -443,17 +471,41 @@ class CounterfactualSampler:
             self.stats.accepted[stat_key] += 1
             chosen[p] = accepted
             cf.assignments.append(
-                Assignment(tuple(sorted(p)), accepted, int(cf.frames[lo]), int(cf.frames[hi - 1]) + 1)
+                Assignment(tuple(sorted(p)), accepted, int(cf.frames[lo + i]), int(cf.frames[lo + j - 1]) + 1)
             )
         return chosen
+
+    def _held(self, demo: str) -> np.ndarray:
+        """(T, entities) bool: whether some arm touches each scene entity at each recorded state of a demo
+        (computed on first use: collision detection only)."""
+        held = self._held_cache.get(demo)
+        if held is None:
+            held = self._held_cache[demo] = self._arm_contacts(demo).any(axis=1)
+        return held
+
+    def _arm_contacts(self, demo: str) -> np.ndarray:
+        """(T, arms, entities) bool: which scene entities each arm touches at each recorded state."""
+        arms = [self._entity_index[a] for a in self.scene.arm_specs]
+        states = self.states[demo]
+        out = np.zeros((len(states), len(arms), len(self.scene.entities)), dtype=bool)
+        for t, state in enumerate(states):
+            pairs = self.scene.detect_contacts(state)
+            e1, e2 = pairs[:, 0].astype(int), pairs[:, 1].astype(int)
+            for i, a in enumerate(arms):
+                for mine, other in ((e1, e2), (e2, e1)):
+                    touched = other[(mine == a) & (other >= 0)]
+                    out[t, i, touched] = True
+        for i, a in enumerate(arms):
+            out[:, i, a] = False  # an arm's fingers touching each other hold nothing
+        return out
 
     def _validate(
         self, source: str, rows: np.ndarray, trial: np.ndarray, labels: np.ndarray, p: Partition, donor: str
     ) -> Verdict:
         if self.validator is None:
             return Verdict(True)
-        for state in trial:
-            verdict = self.validator.contacts_ok(state, labels)
+        for state, row_labels in zip(trial, labels, strict=True):
+            verdict = self.validator.contacts_ok(state, row_labels)
             if not verdict.ok:
                 return verdict
         for seg_index in dict.fromkeys(self.frame_segment[source][rows].tolist()):

@@ -140,7 +140,7 @@ class CausalResample:
             "settle_tol": self.settle_tol,
             "max_draws": self.max_draws,
             "include_sources": self.keeps_sources,
-            "output": 2,  # counterfactual episodes carry their coherent segments
+            "output": 3,  # 2: episodes carry their coherent segments; 3: nothing is taken out of a hand
             "validate": self.validate,
             "coherent": self.coherent,
             "gripper": self.gripper,
