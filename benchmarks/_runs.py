@@ -52,6 +52,15 @@ EXECUTION_HELP = (
 )
 
 
+# What a report says under its list of checkpoints when they ran under several executions.
+EXECUTION_NOTE = (
+    "\nEach checkpoint is rolled out under every execution; a row's `[how]` names it where it is not ACT's "
+    "temporal ensembling with k = 0.01 (`ensemble:K`: weights exp(-K i), i = 0 for the oldest prediction; "
+    "`every:N`: the predicted chunk executed open loop, a new one every N steps; `chunk`: a new one when the "
+    "last has run out).\n"
+)
+
+
 def parse_execution(spec: str) -> dict:
     """An --execution value as `checkpoint_rollouts`' keyword arguments, or SystemExit naming the value."""
     name, _, value = spec.partition(":")

@@ -3,7 +3,7 @@ trained on close: the measurement behind "the grasp rate does not rise with the 
 subtask rates cannot explain.
 
     python benchmarks/grasp_error.py CKPT [CKPT ...] [--rollouts 20] [--seed 1000] [--demos 200]
-        [--page grasp_error]
+        [--page grasp_error] [--execution HOW ...]
 
 Each checkpoint (e.g. a `paper_tables.py` run's last `checkpoints/step_*.pt`) is rolled out as `rocoda eval`
 does, on the same initial scenes for the same `--seed` (`paper_tables.py` evaluates training seed S with
@@ -21,7 +21,9 @@ command closes (the command > 0), the script reads the object's centre in the gr
 and whether that first close ends in the grasp signal before the gripper reopens, and whether the rollout
 ever grasps. The same is read from the checkpoint's own training data (rebuilt from its config: the cache
 serves it), in the first `--demos` episodes, from the recorded state after each one's first closing action,
-so the rollouts' errors stand next to the spread the policy was shown. The table goes to
+so the rollouts' errors stand next to the spread the policy was shown. With `--execution` (repeatable),
+each checkpoint is rolled out under each way of executing its chunks, on the same scenes, one row each
+(named `[how]` where it is not ACT's ensembling); its demos are read once. The table goes to
 docs/benchmarks/PAGE.md and the picture to docs/images/PAGE.png; nothing in the run folders is written.
 """
 
@@ -39,9 +41,12 @@ import numpy as np
 from _plot import scatter_panels
 from _report import report, table
 from _runs import (
+    EXECUTION_HELP,
+    EXECUTION_NOTE,
     checkpoint_arguments,
     gripper_column,
     median,
+    parse_execution,
     per_checkpoint,
     run_label,
     shown,
@@ -137,14 +142,21 @@ def demo_closes(ckpt: dict, count: int) -> list[Close]:
     return closes
 
 
-def watch_checkpoint(path: str, rollouts: int, seed: int, demos: int) -> dict:
-    """Plain values (a worker process hands them back): the rollouts' and the demos' closes."""
+def watch_checkpoint(path: str, rollouts: int, seed: int, demos: int, execution: str = "ensemble") -> dict:
+    """Plain values (a worker process hands them back): the rollouts' and the demos' closes, the actions
+    executed as `execution` (an --execution value) says."""
     ckpt = load_checkpoint(path)
     task = make_task(ckpt["data"]["task"], **ckpt["data"]["task_config"])
     arm, signal, obj = grasp_target(task)
     watch = GraspWatch(arm, signal, obj)
     _, outcome = checkpoint_rollouts(
-        path, rollouts=rollouts, seed=seed, progress=False, record_frames=False, on_step=watch
+        path,
+        rollouts=rollouts,
+        seed=seed,
+        progress=False,
+        record_frames=False,
+        on_step=watch,
+        **parse_execution(execution),
     )
     n = len(outcome.success)
     ws = [watch.rollouts.get(i, RolloutWatch()) for i in range(n)]
@@ -153,7 +165,7 @@ def watch_checkpoint(path: str, rollouts: int, seed: int, demos: int) -> dict:
         "object": obj,
         "rollouts": [asdict(w.first) if w.first else None for w in ws],
         "ever": [w.ever for w in ws],
-        "demos": [asdict(c) for c in demo_closes(ckpt, demos)],
+        "demos": [asdict(c) for c in demo_closes(ckpt, demos)] if demos else [],
     }
 
 
@@ -205,18 +217,29 @@ def main() -> None:
         help="the report's name: docs/benchmarks/PAGE.md and docs/images/PAGE.png (so that one set of "
         "checkpoints does not replace another's)",
     )
+    parser.add_argument("--execution", action="append", metavar="HOW", help=EXECUTION_HELP)
     args = parser.parse_args()
+    executions = args.execution or ["ensemble"]
+    for how in executions:
+        parse_execution(how)  # a bad value ends the run before any rollout
     rollouts, demos = (3, 10) if args.quick else (args.rollouts, args.demos)
-    jobs = [(path, rollouts, args.seed, demos) for path in args.checkpoints]
+    # One row a (checkpoint, execution); a checkpoint's demos are read with its first execution only.
+    runs = [(path, how) for path in args.checkpoints for how in executions]
+    labels = [run_label(path) + ("" if how == "ensemble" else f" [{how}]") for path, how in runs]
+    jobs = [(path, rollouts, args.seed, demos if how == executions[0] else 0, how) for path, how in runs]
     watched = per_checkpoint(watch_checkpoint, jobs, args.workers)
+    first = {path: w for (path, how), w in zip(runs, watched, strict=True) if how == executions[0]}
+    for (path, _), w in zip(runs, watched, strict=True):
+        w["demos"] = first[path]["demos"]
     rows, results = [], {}
-    for path, w in zip(args.checkpoints, watched, strict=True):
-        name = run_label(path)
+    for (_, how), name, w in zip(runs, labels, watched, strict=True):
         firsts = [Close(**c) for c in w["rollouts"] if c is not None]
-        shown_demos = [Close(**c) for c in w["demos"]]
-        rows.append(row(f"{name}: training demos", shown_demos, len(shown_demos), None))
+        if how == executions[0]:
+            shown_demos = [Close(**c) for c in w["demos"]]
+            rows.append(row(f"{name.split(' [')[0]}: training demos", shown_demos, len(shown_demos), None))
         rows.append(row(f"{name}: rollouts", firsts, len(w["rollouts"]), sum(w["ever"])))
-        key = name.split("-")[0].replace("/", "_")  # <row>_seed<S>
+        tag = name.partition(" [")[2].rstrip("]").replace(":", "")
+        key = name.split("-")[0].replace("/", "_") + (f"_{tag}" if tag else "")  # <row>_seed<S>[_<how>]
         n = len(w["rollouts"])
         results[f"first_close_grasp_rate_{key}"] = sum(c.grasped for c in firsts) / n if n else math.nan
     task = watched[0]["task"] if watched else "-"
@@ -242,22 +265,26 @@ def main() -> None:
         "the object\": the slope of the grip point's world x (y) at the first close on the object's x (y) "
         "when the episode began (1: the gripper goes where the object is; 0: it closes at one place "
         "whatever the scene). The checkpoints "
-        f"(with `--rollouts {rollouts} --seed {args.seed} --demos {demos}`):\n\n"
+        f"(with `--rollouts {rollouts} --seed {args.seed} --demos {demos}"
+        + "".join(f" --execution {how}" for how in executions if args.execution)
+        + "`):\n\n"
         + "".join(f"- `{shown(p)}`\n" for p in args.checkpoints)
+        + ("" if executions == ["ensemble"] else EXECUTION_NOTE)
         + "\n"
         + table(header, rows)
     )
     if not args.quick:  # a quick run must not replace the picture the docs show
         ring = POD_RADIUS if task == "coffee" else None
         panels = []
-        for path, w in zip(args.checkpoints, watched, strict=True):
+        for name, w in zip(labels, watched, strict=True):
             demo_points = [(c["across"] * 1000, c["along"] * 1000, None) for c in w["demos"]]
             rollout_points = [
                 (c["across"] * 1000, c["along"] * 1000, 2 if c["grasped"] else 3)
                 for c in w["rollouts"]
                 if c is not None
             ]
-            panels.append((run_label(path).split("-")[0], demo_points + rollout_points))
+            run, _, how = name.partition(" [")
+            panels.append((run.split("-")[0] + (f" [{how}" if how else ""), demo_points + rollout_points))
         scatter_panels(
             args.page,
             f"{task}: the {obj}'s centre in the gripper's frame at the first close",

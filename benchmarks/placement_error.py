@@ -1,19 +1,20 @@
 """Where a policy lets each piece go and where it comes to rest, against its seat (three-piece assembly's
-two pieces in their sockets, coffee's pod in the machine's holder), beside where the demos it was trained
-on let go: the measurement behind "no row seats piece 1" and "the pod is carried to the holder but not
-inserted", which task success and the subtask rates cannot give.
+two pieces in their sockets, coffee's pod in the machine's holder, stack_three's green cube on the red
+and blue on green), beside where the demos it was trained on let go: the measurement behind "no row seats
+piece 1" and "the pod is carried to the holder but not inserted", which task success and the subtask
+rates cannot give.
 
     python benchmarks/placement_error.py CKPT [CKPT ...] [--rollouts 20] [--seed 1000] [--demos 200]
         [--page PAGE] [--execution HOW ...]
 
-Each checkpoint (a policy trained on `three_piece_assembly` or `coffee`, e.g. a `paper_tables.py` run's
-last `checkpoints/step_*.pt`; all of one task) is rolled out as `rocoda eval` does, on the same initial
-scenes for the same `--seed` (`paper_tables.py` evaluates training seed S with seed 1000 + S, so its first
-rollouts are these). At every step the script reads each piece's pose in its support's frame (piece 1 in
-the base, piece 2 in piece 1, the pod in the machine), relative to where the seated piece sits: the x/y
-error (the larger of the two), the height above the seat, the heading error (modulo the half turn a
-rectangle allows; none for the round pod) and the tilt (the angle between the piece's and the support's
-up axes). For each rollout it records:
+Each checkpoint (a policy trained on `three_piece_assembly`, `coffee` or `stack_three`, e.g. a
+`paper_tables.py` run's last `checkpoints/step_*.pt`; all of one task) is rolled out as `rocoda eval`
+does, on the same initial scenes for the same `--seed` (`paper_tables.py` evaluates training seed S with
+seed 1000 + S, so its first rollouts are these). At every step the script reads each piece's pose in its
+support's frame (piece 1 in the base, piece 2 in piece 1, the pod in the machine, each cube in the one
+below), relative to where the seated piece sits: the x/y error (the larger of the two), the height above
+the seat, the heading error (modulo the half turn a rectangle allows; none for the round pod and the
+cubes) and the tilt (the angle between the piece's and the support's up axes). For each rollout it records:
 
 - carried: the piece, grasped, came within 2 cm (each of x and y) of its seat;
 - let go: the state after the first opening command that follows a step with the piece grasped, at the
@@ -22,7 +23,8 @@ up axes). For each rollout it records:
 - set down: after a grasp, the piece, free of the arm and at rest (slower than 5 cm/s), lay within 2 cm of
   its seat; the errors of its closest such rest. Three-piece assembly's seat check (`insert_1`,
   `insert_2`) asks for 4 mm, 4 mm and 0.1 rad; the pod fits its holder's cup within 4 mm of its centre and
-  sits on the floor within 6 mm. A piece tilted past about 10 degrees is wider across than its socket.
+  sits on the floor within 6 mm; a cube sits on the one below within its half size (21 mm) and 8 mm of
+  one cube height. A piece tilted past about 10 degrees is wider across than its socket.
 
 Rows are named by the run folder (`<row>/seed<S>-<digest>`), and by how the actions were executed where
 `--execution` is given otherwise than ACT's ensembling (`ensemble:K`, `every:N`, `chunk`: each checkpoint is
@@ -47,6 +49,7 @@ from _plot import scatter_panels
 from _report import report, table
 from _runs import (
     EXECUTION_HELP,
+    EXECUTION_NOTE,
     checkpoint_arguments,
     gripper_column,
     median,
@@ -60,7 +63,7 @@ from _runs import (
 
 from rocoda_torch.eval.evaluate import checkpoint_rollouts
 from rocoda_torch.eval.train import load_checkpoint
-from rocoda_torch.sim.tasks import coffee
+from rocoda_torch.sim.tasks import coffee, stack_three
 from rocoda_torch.sim.tasks.three_piece_assembly import (
     BASE_SOCKET_INNER,
     BLOCK_HALF,
@@ -103,7 +106,7 @@ class Seats:
     tol_heading: float | None  # None: a round piece, any heading fits
     what: str  # the seat, in the report's title
     title: str  # the task, in the report's title
-    jams: dict[str, float]  # piece -> the tilt above which it is wider across than its socket
+    jams: dict[str, float]  # piece -> the tilt above which it is wider across than its socket (if any)
 
     def fits(self, heading: float) -> bool:
         return self.tol_heading is None or heading < self.tol_heading
@@ -114,6 +117,7 @@ class Seats:
         return xy < self.tol_xy and abs(dz) < self.tol_z and self.fits(heading)
 
 
+CUBE_ON_CUBE = np.array([0.0, 0.0, 2 * stack_three.HALF])
 POD_SEATED = np.array([coffee.HOLDER_X, 0.0, coffee.HOLDER_FLOOR + coffee.POD_HALF])
 SEATS = {
     "three_piece_assembly": Seats(
@@ -137,6 +141,21 @@ SEATS = {
         "holder",
         "Coffee",
         {"coffee_pod": jam_tilt(coffee.POD_RADIUS, coffee.POD_HALF, coffee.HOLDER_INNER)},
+    ),
+    # A cube on a cube has no socket: `on_top` asks for its centre within one half size of the lower
+    # cube's (radially; the x/y error here is the larger of the two), one cube height up within 8 mm,
+    # and any heading.
+    "stack_three": Seats(
+        (
+            ("cube_green", "cube_red", CUBE_ON_CUBE, "grasp_green"),
+            ("cube_blue", "cube_green", CUBE_ON_CUBE, "grasp_blue"),
+        ),
+        stack_three.HALF,
+        0.008,
+        None,
+        "lower cube",
+        "Stack three",
+        {},
     ),
 }
 
@@ -178,6 +197,9 @@ class PieceWatch:
     let_go_offset: tuple[float, float] | None = None  # that release's x, y from the seat (support frame)
     let_go_world: tuple[float, float] | None = None  # the piece's world x, y there
     seat_world: tuple[float, float] | None = None  # the seat's world x, y there
+    first_let_go: tuple[float, float, float, float] | None = None  # the first release, wherever it was
+    first_let_go_opened: bool = False
+    lowest_carried: float | None = None  # the lowest height above the seat, held within 2 cm of it
     holding: bool = False  # grasped, and the arm has touched it ever since
 
     def see(self, scene, signals: dict, opening: bool, pair: Pair) -> None:
@@ -189,8 +211,12 @@ class PieceWatch:
         if signals[grasp]:
             self.grasped = self.holding = True
             self.carried |= near
+            if near and (self.lowest_carried is None or error[1] < self.lowest_carried):
+                self.lowest_carried = error[1]
         elif self.holding and free:  # the first state it is out of the hand since the grasp
             self.holding = False
+            if self.first_let_go is None:
+                self.first_let_go, self.first_let_go_opened = error, opening
             if near and nearer(self.let_go, error) is error:
                 self.let_go, self.let_go_opened = error, opening
                 dx, dy = (in_frame(scene, piece, support) - where)[:2]
@@ -292,17 +318,26 @@ def let_go_row(name: str, piece: str, ws: list[PieceWatch], seats: Seats) -> lis
         median(dz, 1000),
         median([math.degrees(a) for a in tilt], 1),
         f"{sum(e < seats.tol_xy for e in xy)}",
-        f"{sum(a < seats.jams[piece] for a in tilt)}",
+        f"{sum(a < seats.jams[piece] for a in tilt)}" if piece in seats.jams else "-",
         " / ".join(slope([w.seat_world[k] for w in let], [w.let_go_world[k] for w in let]) for k in (0, 1)),
     ]
 
 
-EXECUTION_NOTE = (
-    "\nEach checkpoint is rolled out under every execution; a row's `[how]` names it where it is not ACT's "
-    "temporal ensembling with k = 0.01 (`ensemble:K`: weights exp(-K i), i = 0 for the oldest prediction; "
-    "`every:N`: the predicted chunk executed open loop, a new one every N steps; `chunk`: a new one when the "
-    "last has run out).\n"
-)
+def first_let_go_row(name: str, piece: str, ws: list[PieceWatch]) -> list[str]:
+    let = [w for w in ws if w.first_let_go is not None]
+    xy, dz = ([w.first_let_go[k] for w in let] for k in range(2))
+    lows = [w.lowest_carried for w in ws if w.lowest_carried is not None]
+    return [
+        name,
+        piece,
+        f"{len(lows)}",
+        median(lows, 1000),
+        f"{len(let)} / {sum(w.grasped for w in ws)}",
+        f"{sum(w.first_let_go_opened for w in let)}",
+        f"{sum(e < NEAR for e in xy)}",
+        median(xy, 1000),
+        median(dz, 1000),
+    ]
 
 
 def let_go_picture(page: str, seats: Seats, labels: list[str], watched: list) -> None:
@@ -325,6 +360,7 @@ def let_go_picture(page: str, seats: Seats, labels: list[str], watched: list) ->
             run, _, how = name.partition(" [")
             label = run.split("-")[0] + (f" [{how}" if how else "")
             panels.append((label if len(seats.pairs) == 1 else f"{label}, {piece}", points))
+    boxed = seats.tol_xy < NEAR  # a seat as wide as the panel (a cube's) is not drawn
     scatter_panels(
         page,
         f"{seats.title}: where the piece leaves the hand, against its {seats.what}",
@@ -332,8 +368,8 @@ def let_go_picture(page: str, seats: Seats, labels: list[str], watched: list) ->
         span=NEAR * 1000,
         axes=(f"x from the seat in the {seats.what}'s frame (mm)", "y (mm)"),
         note="grey: training demos; green: rollouts, let go by an opening command; red: slipped out of a "
-        f"closed hand; square: the seat's {seats.tol_xy * 1000:.0f} mm",
-        square=seats.tol_xy * 1000,
+        "closed hand" + (f"; square: the seat's {seats.tol_xy * 1000:.0f} mm" if boxed else ""),
+        square=seats.tol_xy * 1000 if boxed else None,
     )
 
 
@@ -370,7 +406,7 @@ def main() -> None:
     if len(tasks) > 1:
         raise SystemExit(f"the checkpoints are policies for several tasks {tasks}: give those of one")
     seats = SEATS[tasks[0]]
-    rows, let_go_rows, results = [], [], {}
+    rows, let_go_rows, first_rows, results = [], [], [], {}
     for (_, how), name, (_, n, pieces, demo_pieces) in zip(runs, labels, watched, strict=True):
         for piece, *_ in seats.pairs:
             ws = [PieceWatch(**pieces[i][piece]) if i in pieces else PieceWatch() for i in range(n)]
@@ -381,9 +417,10 @@ def main() -> None:
             for label, group in groups:
                 rows.append(rest_row(label, piece, group, seats))
                 let_go_rows.append(let_go_row(label, piece, group, seats))
+                first_rows.append(first_let_go_row(label, piece, group))
             # <row>_seed<S>[_<execution>]_<piece>
-            how = name.partition(" [")[2].rstrip("]").replace(":", "")
-            key = f"{name.split('-')[0].replace('/', '_')}{f'_{how}' if how else ''}_{piece}"
+            tag = name.partition(" [")[2].rstrip("]").replace(":", "")
+            key = f"{name.split('-')[0].replace('/', '_')}{f'_{tag}' if tag else ''}_{piece}"
             best = [w.best for w in ws if w.best is not None]
             results[f"set_down_rate_{key}"] = len(best) / n if n else math.nan
             results[f"seated_pose_rate_{key}"] = sum(map(seats.seated, best)) / n if n else math.nan
@@ -413,6 +450,17 @@ def main() -> None:
         "tilted less than jams",
         "release follows the seat: x / y",
     ]
+    first_header = [
+        "run",
+        "piece",
+        "carried near the seat",
+        "median lowest height held there (mm above seat)",
+        "released after a grasp",
+        "by an opening command",
+        f"within {NEAR * 100:.0f} cm",
+        "median x/y error (mm)",
+        "median height above seat (mm)",
+    ]
     body = (
         f"{rollouts} rollouts a checkpoint, seed {args.seed}"
         f"{f', {horizon} steps' if horizon else ''}; the first {demos} training episodes of each "
@@ -430,13 +478,26 @@ def main() -> None:
         f"contact with the arm), at the release nearest the seat within {NEAR * 100:.0f} cm (one an "
         'episode). "By an opening command": the command that led to that state opened the gripper (the '
         "others slipped out of a closed hand). Tilt: the angle between the piece's and its support's up "
-        "axes; tilted more than "
-        + ", ".join(f"{math.degrees(a):.1f} deg ({p})" for p, a in seats.jams.items())
-        + ", a piece is wider across than its socket and cannot go down into it until it straightens. "
-        "The two columns before the last count releases. The last: the least-squares slope of the "
+        "axes"
+        + (
+            "; tilted more than "
+            + ", ".join(f"{math.degrees(a):.1f} deg ({p})" for p, a in seats.jams.items())
+            + ", a piece is wider across than its socket and cannot go down into it until it straightens. "
+            if seats.jams
+            else " (no socket here to jam in). "
+        )
+        + "The two columns before the last count releases. The last: the least-squares slope of the "
         "piece's world x (y) at the release on the seat's world x (y) there, over the episodes; 1 when "
         "the hand goes wherever the seat is, below 1 when it lets go nearer where the seat is on "
-        "average.\n\n" + table(let_go_header, let_go_rows)
+        "average.\n\n"
+        + table(let_go_header, let_go_rows)
+        + "\n\n## How low each piece is held, and where it first leaves the hand\n\nThe episodes that "
+        f"carried the piece within {NEAR * 100:.0f} cm of its seat (each of x and y) and the median of the "
+        "lowest height above the seat it was held at there (how far down the hand brought it). Then the "
+        "first state out of the hand after the first grasp, wherever it is (a piece let go far from its "
+        "seat never enters the table above): how many of the episodes that grasped it let it go, how "
+        f"many by an opening command, how many within {NEAR * 100:.0f} cm of the seat, and the seat "
+        "errors there.\n\n" + table(first_header, first_rows)
     )
     task = tasks[0]
     page = args.page or ("placement_error" if task == "three_piece_assembly" else f"placement_error_{task}")
