@@ -559,86 +559,113 @@ def mean_std(values: list[float]) -> str:
     return text + (f" ± {np.std(pct):.1f}" if len(pct) > 1 else "") + f" (n={len(pct)})"
 
 
+BEFORE_FIX = "_before_fix"  # the suffix of a table's section and pictures from the earlier counterfactuals
+
+
+def profile_groups(recs: list[dict]) -> list[tuple[str, list[dict]]]:
+    """A table's records as the report shows them: ("", the current profile's records) and, where that
+    profile has counterfactuals of the current version and the table has records of the same profile
+    made before the counterfactuals' fix, (BEFORE_FIX, those). The current profile: that of the latest
+    record with today's counterfactuals, else that of the latest record (one profile per section)."""
+    if not recs:
+        return []
+    pool = [r for r in recs if r["profile"].get("counterfactuals") == COUNTERFACTUALS] or recs
+    current = [r for r in pool if r["profile_digest"] == pool[-1]["profile_digest"]]
+    groups = [("", current)]
+    prof = current[0]["profile"]
+    if "counterfactuals" in prof:
+        earlier = {k: v for k, v in prof.items() if k != "counterfactuals"}
+        before = [r for r in recs if r["profile"] == earlier]
+        if before:
+            groups.append((BEFORE_FIX, before))
+    return groups
+
+
 def report_tables(records: list[dict], profile_digests: set[str] | None) -> tuple[str, dict]:
     """Markdown of every table that has records (only those of `profile_digests` where given), and the
-    chart groups."""
+    chart groups (a table's name, with BEFORE_FIX for its records on the earlier counterfactuals)."""
     parts, charts = [], {}
     for name, spec in TABLES.items():
-        recs = [
+        selected = [
             r
             for r in records
             if r["table"] == name and (profile_digests is None or r["profile_digest"] in profile_digests)
         ]
-        if not recs:
-            continue
-        latest = recs[-1]["profile_digest"]  # one profile per table: the one of its latest record
-        recs = [r for r in recs if r["profile_digest"] == latest]
-        variants = spec["variants"]
-        header = [
-            "row",
-            *(f"success % {v}" for v in variants),
-            "paper %",
-            "subtasks reached % (in distribution)",
-            "re-grasp %",
-            *(
-                ["first grasp made to miss %", "reopened % after it", "re-grasp % after it"]
-                if "missed_grasp" in variants
-                else []
-            ),
-            "train min",
-            "eval min",
-        ]
-        rows, success, reached = [], [], {}
-        for row in spec["rows"]:
-            rr = [r for r in recs if r["row"] == row]
-            if not rr:
-                continue
-            cells = [row]
-            for v in variants:
-                cells.append(mean_std([r["eval"][v]["success_rate"] for r in rr if v in r["eval"]]))
-            cells.append(_paper(name, row))
-            signals = rr[0]["eval"]["in_distribution"]["signal_rates"]
-            cells.append(", ".join(f"{s} {_signal_pct(rr, s):.0f}" for s in signals))
-            cells.append(f"{100 * np.mean([r['eval']['in_distribution']['regrasp_rate'] for r in rr]):.0f}")
-            if "missed_grasp" in variants:
-                missed = [r["eval"]["missed_grasp"] for r in rr if "missed_grasp" in r["eval"]]
-                cells.append(mean_std([m["perturbed_rate"] for m in missed]))
-                cells.append(mean_std([m["reopened_rate_when_perturbed"] for m in missed]))
-                cells.append(mean_std([m["regrasp_rate_when_perturbed"] for m in missed]))
-            cells.append(f"{np.mean([r['minutes']['train'] for r in rr]):.1f}")
-            cells.append(f"{np.mean([r['minutes']['eval'] for r in rr]):.1f}")
-            rows.append(cells)
-            rate = float(np.mean([r["eval"]["in_distribution"]["success_rate"] for r in rr]))
-            success.append((row, 100 * rate))
-            reached[row] = {sig: _signal_pct(rr, sig) for sig in signals}
-        prof = recs[0]["profile"]
-        backbone = "per-row" if "row_policy" in spec else prof["policy"].get("backbone", "grid")
-        backbone += " backbone"
-        if backbone == "keypoints backbone":
-            per = prof["policy"].get("keypoint_tokens", "per_keypoint").replace("per_", "")
-            backbone += f", one token per {per},"
-        parts.append(
-            f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras']) or 'none: low-dim'})\n\n"
-            f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
-            f"{prof['steps']} steps of batch {prof['batch_size']}, "
-            + (
-                f"{prof['image_size']} px images ({backbone} trained from scratch), "
-                if spec["cameras"]
-                else ""
-            )
-            + (
-                f"{prof['causal']['num_per_episode']} counterfactual episodes per demo drawn once, "
-                if "causal" in prof
-                else ""
-            )
-            + f"{prof['rollouts']} rollouts per (row, seed)"
-            + ". Success: task success at any step of the horizon; the last checkpoint. "
-            + CELL_NOTE
-            + _machines_line(recs)
-            + table(header, rows)
-        )
-        charts[name] = _chart_bars(success, reached)
+        for suffix, recs in profile_groups(selected):
+            part, charts[name + suffix] = _table_section(name, spec, recs, suffix)
+            parts.append(part)
     return "\n\n".join(parts), charts
+
+
+def _table_section(name: str, spec: dict, recs: list[dict], suffix: str) -> tuple[str, list]:
+    """One table's section of the report (its records of one profile) and its chart's bars."""
+    variants = spec["variants"]
+    header = [
+        "row",
+        *(f"success % {v}" for v in variants),
+        "paper %",
+        "subtasks reached % (in distribution)",
+        "re-grasp %",
+        *(
+            ["first grasp made to miss %", "reopened % after it", "re-grasp % after it"]
+            if "missed_grasp" in variants
+            else []
+        ),
+        "train min",
+        "eval min",
+    ]
+    rows, success, reached = [], [], {}
+    for row in spec["rows"]:
+        rr = [r for r in recs if r["row"] == row]
+        if not rr:
+            continue
+        cells = [row]
+        for v in variants:
+            cells.append(mean_std([r["eval"][v]["success_rate"] for r in rr if v in r["eval"]]))
+        cells.append(_paper(name, row))
+        signals = rr[0]["eval"]["in_distribution"]["signal_rates"]
+        cells.append(", ".join(f"{s} {_signal_pct(rr, s):.0f}" for s in signals))
+        cells.append(f"{100 * np.mean([r['eval']['in_distribution']['regrasp_rate'] for r in rr]):.0f}")
+        if "missed_grasp" in variants:
+            missed = [r["eval"]["missed_grasp"] for r in rr if "missed_grasp" in r["eval"]]
+            cells.append(mean_std([m["perturbed_rate"] for m in missed]))
+            cells.append(mean_std([m["reopened_rate_when_perturbed"] for m in missed]))
+            cells.append(mean_std([m["regrasp_rate_when_perturbed"] for m in missed]))
+        cells.append(f"{np.mean([r['minutes']['train'] for r in rr]):.1f}")
+        cells.append(f"{np.mean([r['minutes']['eval'] for r in rr]):.1f}")
+        rows.append(cells)
+        rate = float(np.mean([r["eval"]["in_distribution"]["success_rate"] for r in rr]))
+        success.append((row, 100 * rate))
+        reached[row] = {sig: _signal_pct(rr, sig) for sig in signals}
+    prof = recs[0]["profile"]
+    backbone = "per-row" if "row_policy" in spec else prof["policy"].get("backbone", "grid")
+    backbone += " backbone"
+    if backbone == "keypoints backbone":
+        per = prof["policy"].get("keypoint_tokens", "per_keypoint").replace("per_", "")
+        backbone += f", one token per {per},"
+    title = f"## {name} ({spec['task']}, cameras {', '.join(spec['cameras']) or 'none: low-dim'})"
+    if suffix == BEFORE_FIX:
+        title += (
+            ", on the counterfactuals made before the fix of 2026-12-21 (a released cube was taken "
+            "out of the closed hand; docs/causal.md)"
+        )
+    part = (
+        title + "\n\n"
+        f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
+        f"{prof['steps']} steps of batch {prof['batch_size']}, "
+        + (f"{prof['image_size']} px images ({backbone} trained from scratch), " if spec["cameras"] else "")
+        + (
+            f"{prof['causal']['num_per_episode']} counterfactual episodes per demo drawn once, "
+            if "causal" in prof
+            else ""
+        )
+        + f"{prof['rollouts']} rollouts per (row, seed)"
+        + ". Success: task success at any step of the horizon; the last checkpoint. "
+        + CELL_NOTE
+        + _machines_line(recs)
+        + table(header, rows)
+    )
+    return part, _chart_bars(success, reached)
 
 
 def _machines_line(recs: list[dict]) -> str:
@@ -678,37 +705,38 @@ def scaling_curves(records: list[dict]) -> list[Path]:
     for name, spec in TABLES.items():
         if not name.startswith("scaling"):
             continue
-        recs = [r for r in records if r["table"] == name]
-        if not recs:
-            continue
-        recs = [r for r in recs if r["profile_digest"] == recs[-1]["profile_digest"]]
-        sizes = sorted({int(row.split("_")[0]) for row in spec["rows"]})
-        first = make_task(spec["task"]).subtasks[0].signal
-        series = []
-        paper = PAPER.get(name.removesuffix("_lowdim"), {})
-        for colour, kind in enumerate(("causal", "plain")):
-            series.append(
-                (f"{kind}: success", [_row_pct(recs, f"{n}_{kind}", None) for n in sizes], colour, "solid")
-            )
-            if first:
-                subtask = [_row_pct(recs, f"{n}_{kind}", first) for n in sizes]
-                series.append((f"{kind}: {first}", subtask, colour, "thin"))
-            if paper:
-                series.append(
-                    (f"{kind}: success, paper", [paper.get(f"{n}_{kind}") for n in sizes], colour, "dashed")
-                )
-        policy = "low-dim" if not spec["cameras"] else "image"
-        paths.append(
-            line_chart(
-                f"paper_{name}_curve",
-                f"{name} ({spec['task']}, {policy} ACT): in-distribution % against source demos",
-                sizes,
-                series,
-                "%",
-                note="x: demos SE3Retarget generates from the 10 sources (log scale); dashed: the paper's",
-            )
-        )
+        for suffix, recs in profile_groups([r for r in records if r["table"] == name]):
+            paths.append(_scaling_curve(name, spec, recs, suffix))
     return paths
+
+
+def _scaling_curve(name: str, spec: dict, recs: list[dict], suffix: str) -> Path:
+    """One scaling table's curve from its records of one profile (`profile_groups`)."""
+    sizes = sorted({int(row.split("_")[0]) for row in spec["rows"]})
+    first = make_task(spec["task"]).subtasks[0].signal
+    series = []
+    paper = PAPER.get(name.removesuffix("_lowdim"), {})
+    for colour, kind in enumerate(("causal", "plain")):
+        series.append(
+            (f"{kind}: success", [_row_pct(recs, f"{n}_{kind}", None) for n in sizes], colour, "solid")
+        )
+        if first:
+            subtask = [_row_pct(recs, f"{n}_{kind}", first) for n in sizes]
+            series.append((f"{kind}: {first}", subtask, colour, "thin"))
+        if paper:
+            series.append(
+                (f"{kind}: success, paper", [paper.get(f"{n}_{kind}") for n in sizes], colour, "dashed")
+            )
+    policy = "low-dim" if not spec["cameras"] else "image"
+    before = ", counterfactuals before the fix" if suffix == BEFORE_FIX else ""
+    return line_chart(
+        f"paper_{name}_curve{suffix}",
+        f"{name} ({spec['task']}, {policy} ACT{before}): in-distribution % against source demos",
+        sizes,
+        series,
+        "%",
+        note="x: demos SE3Retarget generates from the 10 sources (log scale); dashed: the paper's",
+    )
 
 
 def _row_pct(records: list[dict], row: str, signal: str | None) -> float | None:
