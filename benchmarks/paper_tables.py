@@ -243,6 +243,26 @@ TABLES["offsets_lowdim"] = {
     "row_policy": {"200_offsets": OFFSETS},
 }
 
+# Not the paper's: counterfactual episodes drawn with a lead (`CausalResample(lead=...)`): what a donor
+# gave is handed back to the source's own state a chunk before the arm acts on it, and the chunks run on
+# past the episode's cuts, so that the counterfactual items' chunks hold the grasps and releases (without
+# a lead none holds a grasp: benchmarks/chunk_coverage.py). Beside the same rows without it (the twins of
+# scaling_lowdim's 200_causal and 200_plain and main_lowdim's rocoda_wo_visual).
+LEAD = PROFILE["policy"]["chunk"] - 1
+TABLES["lead_lowdim"] = {
+    "task": "stack_three",
+    "cameras": [],
+    "variants": ["in_distribution"],
+    "profile": {"steps": 6000},
+    "rows": {
+        "200_plain": [se3(200)],
+        "200_causal": [se3(200), *CAUSAL],
+        "200_causal_lead": [se3(200), {**CAUSAL[0], "lead": LEAD}],
+        "200_causal_noise": [se3(200), *CAUSAL, NOISE],
+        "200_causal_lead_noise": [se3(200), {**CAUSAL[0], "lead": LEAD}, NOISE],
+    },
+}
+
 # Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half
 # of 50 in-distribution rollouts (the issue's bar; lerobot's ACT: 18 of 30 on the same kind of data).
 TABLES["sanity"] = {

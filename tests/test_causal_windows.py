@@ -4,6 +4,7 @@ Checked from the states alone, with plain MuJoCo calls."""
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import mujoco
@@ -264,3 +265,103 @@ def test_online_items_never_show_an_object_teleport(stack, env):
         w = ds.index.window(i)
         changed += not np.array_equal(states, np.asarray(ds.episodes[w.episode].states)[w.obs_frames])
     assert changed > len(ds) // 6  # most items are counterfactuals, and none of them jumps
+
+
+def _acted_on(m, d, state, arm_root: int) -> set[int]:
+    """Free bodies the arm touches at a flat state, and those touching what it touches (from MuJoCo)."""
+    d.qpos[:] = state[1 : 1 + m.nq]
+    d.qvel[:] = state[1 + m.nq :]
+    mujoco.mj_forward(m, d)
+    free = {b for b in range(m.nbody) if m.body_jntnum[b] and m.jnt_type[m.body_jntadr[b]] == 0}
+    pairs = set()
+    for c in d.contact[: d.ncon]:
+        b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+        pairs |= {(b1, b2), (b2, b1)}
+    touched = {b for a, b in pairs if m.body_rootid[a] == arm_root and b in free}
+    return touched | {b for a, b in pairs if a in touched and b in free}
+
+
+def test_a_lead_gives_the_scene_back_before_the_arm_acts_and_chunks_hold_the_grasps(stack, env, tmp_path):
+    """Without a lead, a cube resampled while the arm reaches for another gives way to the source's at the
+    grasp's first step: the episode is cut there and no counterfactual item's chunk holds a grasp. With
+    lead = chunk - 1, no cube is taken from a donor at a step when, then or in the `lead` steps after,
+    the source's arm or what it holds touches it, or will touch it later in the same gripper phase
+    (phases from the recorded gripper commands, contacts from plain MuJoCo); every served item's chunk
+    stops before anything it shows from a donor matters to the arm, which lets chunks run past the cuts;
+    and the counterfactual items' chunks hold grasps, and are cut short, about as often as the recorded
+    ones'."""
+    lead = ACT - 1
+    m, d = env.model, mujoco.MjData(env.model)
+    spec = env.controllers["robot0"].spec
+    root = m.body_rootid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, spec.hand)]
+    bodies = {o: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o) for o in env.objects}
+    fingers = [1 + m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in spec.fingers]
+    touching = {}  # demo -> per step, whether the arm touches any object
+    acted = {}  # demo -> per step, the bodies acted on then or later in the step's gripper phase
+    for e in stack:
+        now = [_acted_on(m, d, s, root) for s in np.asarray(e.states)]
+        closed = e.actions[:, -1] > 0
+        cuts = [0, *(np.flatnonzero(closed[1:] != closed[:-1]) + 1).tolist(), len(closed)]
+        later = []
+        for start, end in itertools.pairwise(cuts):
+            # The first steps after a gripper event still show the hand letting go of (or closing on)
+            # what the phase before worked with: they count to that phase.
+            phase = set().union(*now[min(start + 10, end - 1) : end + 10])
+            later += [phase | now[u] for u in range(start, end)]
+        acted[e.name] = later
+        touching[e.name] = [bool(b) for b in now]
+    rates = {}
+    for k in (0, lead):
+        ds = AugmentedDemoDataset(
+            stack,
+            [CausalResample(num_per_episode=2, lead=k)],
+            cameras=[],
+            obs_horizon=OBS,
+            action_horizon=ACT,
+            cache_dir=tmp_path,
+            progress=False,
+        )
+        episodes = list(ds.episodes)
+        counts = {"recorded": [0, 0, 0], "CausalResample": [0, 0, 0]}
+        resampled = 0
+        for i in range(len(ds.index)):
+            w = ds.index.window(i)
+            ep = episodes[w.episode]
+            steps = w.action_steps[~w.action_is_pad]
+            closed = ep.actions[steps, -1] > 0
+            made = ep.provenance.augmentation == "CausalResample"
+            c = counts["CausalResample" if made else "recorded"]
+            c[0] += 1
+            c[1] += bool(np.any(~closed[:-1] & closed[1:]))
+            c[2] += bool(w.action_is_pad.any())
+            if not made or k == 0:
+                continue
+            src = stack[ep.provenance.source_demo]
+            state, own = np.asarray(ep.states)[w.t], np.asarray(src.states)[w.t]
+            pos, own_pos = object_positions(env, state)[0], object_positions(env, own)[0]
+            for j, o in enumerate(env.objects):
+                if np.linalg.norm(pos[j] - own_pos[j]) > 1e-9:
+                    resampled += 1
+                    for ahead in (range(w.t, w.t + lead + 1), steps):
+                        assert not any(bodies[o] in acted[src.name][u] for u in ahead if u < len(src)), (
+                            ep.name,
+                            o,
+                            w.t,
+                        )
+            if np.any(np.abs(state[fingers] - own[fingers]) > 1e-9):
+                resampled += 1
+                for ahead in (range(w.t, w.t + lead + 1), steps):
+                    assert not any(touching[src.name][u] for u in ahead if u < len(src)), (ep.name, w.t)
+        rates[k] = {origin: (grasps / n, padded / n) for origin, (n, grasps, padded) in counts.items()}
+        assert k == 0 or resampled > 100 * len(stack)
+    with pytest.raises(ValueError, match="lead applies to mode='episode'"):
+        CausalResample(mode="online", lead=lead)
+    with pytest.raises(ValueError, match="lead must be a non-negative integer"):
+        CausalResample(lead=-1)
+    grasps, padded = rates[lead]["recorded"]
+    assert grasps > 0 and rates[0]["recorded"] == (grasps, padded)
+    assert rates[0]["CausalResample"][0] < 0.25 * grasps
+    assert rates[lead]["CausalResample"][0] > 0.75 * grasps
+    # Without a lead every cut pads the chunks before it; with one, chunks run on past the cuts.
+    assert rates[0]["CausalResample"][1] > 2 * padded
+    assert rates[lead]["CausalResample"][1] < 1.25 * padded

@@ -13,6 +13,9 @@ from .phases import PhaseTable
 from .resample import Counterfactual
 
 SEGMENT_KEY = "rocoda_segment"
+# Per step, the last step an item's action chunk may reach (episodes drawn with a lead; see
+# `Counterfactual.reach`): the Dataset pads a chunk there rather than at the next cut.
+REACH_KEY = "rocoda_action_reach"
 
 
 def counterfactual_episode(
@@ -70,7 +73,7 @@ def counterfactual_episode(
         phases={arm: phases.phases[source.name][arm].labels() for arm in phases.arms},
         # Where objects stop following one recorded motion (see Counterfactual.segments): other tools read
         # it as demo/<SEGMENT_KEY>; the Dataset never serves a window across a change of it.
-        extras={SEGMENT_KEY: cf.segments()},
+        extras={SEGMENT_KEY: cf.segments(), **({} if cf.reach is None else {REACH_KEY: cf.reach})},
         attrs={k: v for k, v in source.attrs.items() if k == "model_file"},
         provenance=Provenance(
             source_file=source.provenance.source_file,

@@ -76,6 +76,9 @@ class Counterfactual:
     covered: tuple[np.ndarray, np.ndarray] | None = None
     # Finger openings taken from another demo (gripper factorisation), as Assignments of "<arm>.fingers".
     gripper: list[Assignment] = field(default_factory=list)
+    # Episodes drawn with a lead: per row, the last step whose source action is still made without the
+    # arm acting on anything taken from a donor at that row (see `CounterfactualSampler._reach`).
+    reach: np.ndarray | None = None
 
     def segments(self) -> np.ndarray:
         """(rows,) int: a new id wherever some object's state stops following one recorded demo's motion
@@ -144,13 +147,21 @@ class CounterfactualSampler:
         gripper: bool = False,
         gripper_openings: str = "same_phase",
         settle_cache: dict | None = None,
+        lead: int = 0,
     ) -> None:
         """`validator=None` accepts every draw unchecked; `coherent=False` draws every step's partitions
         afresh (both together: the CoDA baseline). `gripper`: in joint segments where an arm touches no
         object, its finger opening is taken from another demo's same segment too (the paper's gripper
         factorisation), validated to add no contact of the arm; `gripper_openings` says where the opening
         comes from (`GRIPPER_OPENINGS`). `donors_per_source`: the most donors each source draws from
-        (`donors(source)`), None for all the others."""
+        (`donors(source)`), None for all the others. `lead` (episodes only): a partition or a finger
+        opening taken from a donor gives way to the source's own state this many steps before the
+        source's arm acts on it (it touches it, or a phase begins where it depends on the arm), so that
+        an action chunk of up to `lead + 1` steps never runs from a resampled state into the source's
+        grasp or placement (see `episode`)."""
+        if isinstance(lead, bool) or not isinstance(lead, int) or lead < 0:
+            raise ValueError(f"lead must be a non-negative integer (steps), got {lead!r}")
+        self.lead = lead
         if gripper_openings not in GRIPPER_OPENINGS:
             raise ValueError(
                 f"gripper_openings must be one of {list(GRIPPER_OPENINGS)}, got {gripper_openings!r}"
@@ -298,6 +309,14 @@ class CounterfactualSampler:
         cf.origins = {name: [("", t) for t in range(T)] for name in self.scene.object_names}
         cf.origins.update({f"{arm}.fingers": [("", t) for t in range(T)] for arm in self._fingers})
         previous: dict[Partition, str] = {}
+        independence = self._independence(source) if self.lead and self.coherent else None
+        ahead = None
+        if independence is not None:
+            objects, fingers = independence
+            ahead = (
+                _all_ahead(objects, self.lead),
+                {arm: _all_ahead(free, self.lead) for arm, free in fingers.items()},
+            )
         for seg in self.segments[source]:
             parts = self._resampleable(source, [seg.phases])
             key = [seg.phases]
@@ -315,22 +334,78 @@ class CounterfactualSampler:
                 phase_tuples=key,
                 prefer=previous,
                 partial=True,
+                allowed=None if ahead is None else ahead[0][seg.start : seg.end],
             )
-            self._fill_fingers(cf, seg.start, seg.end, rng, partial=True)
+            self._fill_fingers(
+                cf, seg.start, seg.end, rng, partial=True, ahead=None if ahead is None else ahead[1]
+            )
+        if independence is not None:
+            cf.reach = self._reach(cf, *independence)
         return cf
 
+    def _independence(self, source: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Where, in a source episode, each entity's state ((T, entities) bool) and each arm's finger
+        opening (arm -> (T,) bool) do not matter to what the arm does.
+
+        An entity is independent at a step when it lies in a partition resampleable in that step's joint
+        segment and no arm of the source touches it there; a finger opening, while its arm touches no
+        object. With a lead, a donor gives a state at step t only where it stays independent from t to
+        t + lead. An item at step t shows the state at t and is taught the source's actions t..t+lead;
+        were a cube resampled at t while the arm grasps at t+5, the chunk would run from one scene into
+        another's grasp, and the episode would be cut there (the Dataset pads a chunk at a cut), so no
+        item's chunk would ever hold the grasp. Given back `lead` steps early, the items before the grasp
+        show the source's own scene, whose chunks hold it."""
+        T = len(self.states[source])
+        independent = np.zeros((T, len(self.scene.entities)), dtype=bool)
+        for seg in self.segments[source]:
+            for p in self._resampleable(source, [seg.phases]):
+                independent[seg.start : seg.end, [self._entity_index[e] for e in p]] = True
+        independent &= ~self._held(source)
+        return independent, dict(self._free.get(source, {}))
+
+    def _reach(
+        self, cf: Counterfactual, independent: np.ndarray, fingers: dict[str, np.ndarray]
+    ) -> np.ndarray:
+        """(rows,) the last step whose source action an item at each row may be taught: until something
+        taken from a donor at that row starts to matter to the arm (past the episode's cuts, which only
+        the observation frames must respect: the actions are the source's throughout)."""
+        T = len(cf.frames)
+        reach = np.full(T, T - 1, dtype=np.int64)
+        for name, per_row in cf.origins.items():
+            taken = np.array([demo != "" for demo, _ in per_row])
+            if not taken.any():
+                continue
+            arm = name.removesuffix(".fingers")
+            mask = fingers[arm] if name != arm else independent[:, self._entity_index[name]]
+            reach[taken] = np.minimum(reach[taken], _run_ends(mask)[taken])
+        return reach
+
     def _fill_fingers(
-        self, cf: Counterfactual, lo: int, hi: int, rng: np.random.Generator, *, partial: bool = False
+        self,
+        cf: Counterfactual,
+        seg_lo: int,
+        seg_hi: int,
+        rng: np.random.Generator,
+        *,
+        partial: bool = False,
+        ahead: dict[str, np.ndarray] | None = None,
     ) -> None:
         """Gripper factorisation over rows lo:hi of one joint segment: for each arm that touches no object
         at any of these source steps, another finger opening (`gripper_openings`), kept only if it gives
         the arm no contact that the counterfactual did not already have. `partial`: an opening held still
         may cover only the longest run of rows where it fits (an episode, whose cuts windows respect; not
-        an item's window, whose frames must agree)."""
-        rows = cf.frames[lo:hi]
+        an item's window, whose frames must agree). `ahead` (episodes, `lead`): per arm, the rows where
+        its opening may be taken at all; an arm's opening then covers the longest run of them."""
         for arm, idx in self._fingers.items():
-            if not self._free[cf.source][arm][rows].all():
+            lo, hi = seg_lo, seg_hi
+            if not self._free[cf.source][arm][cf.frames[lo:hi]].all():
                 continue
+            if ahead is not None:
+                i, j = _longest_run(ahead[arm][cf.frames[lo:hi]])
+                lo, hi = lo + i, lo + j
+                if lo == hi:
+                    continue
+            rows = cf.frames[lo:hi]
             a = self._entity_index[arm]
             for fingers, donor, origin in self._openings(cf.source, arm, rows, rng):
                 base = cf.states[lo:hi]
@@ -408,6 +483,7 @@ class CounterfactualSampler:
         phase_tuples,
         prefer: dict[Partition, str] | None = None,
         partial: bool = False,
+        allowed: np.ndarray | None = None,
     ) -> dict[Partition, str]:
         """Resample `partitions` over rows lo:hi of cf.states (in the given phase combinations), validating
         against what is already there.
@@ -418,7 +494,8 @@ class CounterfactualSampler:
         closed hand. Where the source's arm touches it, it is not independent and is left as it is (no
         draw); a donor whose arm touches it there is a rejected draw (`HELD`). `partial` (a whole
         episode's segment): the donor then covers the longest run of free rows, the others keep the
-        source's states; otherwise (an item's window, whose frames must agree) every row must be free."""
+        source's states; otherwise (an item's window, whose frames must agree) every row must be free.
+        `allowed` ((hi - lo, entities) bool): where each entity may be taken from a donor at all (`lead`)."""
         # Per row, the partition each entity's state comes from (-1: the source); the last column is the
         # world's.
         labels = np.full((hi - lo, len(self.scene.entities) + 1), -1, dtype=np.int64)
@@ -435,6 +512,8 @@ class CounterfactualSampler:
             candidates = candidates[: self.max_draws]
             members = [self._entity_index[e] for e in p]
             free_in_source = ~self._held(cf.source)[rows][:, members].any(axis=1)
+            if allowed is not None:
+                free_in_source &= allowed[:, members].all(axis=1)
             if not (free_in_source.any() if partial else free_in_source.all()):
                 continue  # the source's arm holds it here: it is not independent at these rows
             accepted = None
@@ -594,6 +673,25 @@ def _longest_run(mask: np.ndarray) -> tuple[int, int]:
                 best = (start, t)
             start = None
     return best
+
+
+def _all_ahead(mask: np.ndarray, steps: int) -> np.ndarray:
+    """Whether `mask` holds at each row and the `steps` rows after it (rows past the end count as
+    holding: nothing follows an episode's last step), along axis 0."""
+    out = mask.copy()
+    for k in range(1, steps + 1):
+        out[:-k] &= mask[k:]
+    return out
+
+
+def _run_ends(mask: np.ndarray) -> np.ndarray:
+    """(T,) for each index, the last index of the run of True it lies in (itself where it is False)."""
+    T = len(mask)
+    out = np.arange(T, dtype=np.int64)
+    for t in range(T - 2, -1, -1):
+        if mask[t] and mask[t + 1]:
+            out[t] = out[t + 1]
+    return out
 
 
 def _frame_index(segments: list[Segment]) -> np.ndarray:

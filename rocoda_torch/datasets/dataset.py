@@ -26,7 +26,7 @@ from torch.utils.data import Dataset
 from torchvision import tv_tensors
 
 from ..backends import Backend, run_key
-from ..causal.output import SEGMENT_KEY
+from ..causal.output import REACH_KEY, SEGMENT_KEY
 from ..episodes import EpisodeSet, fingerprint
 from ..io.h5cache import open_readonly, read_rows
 from ..io.robomimic import read_robomimic
@@ -137,6 +137,7 @@ class AugmentedDemoDataset(Dataset):
             obs_horizon,
             action_horizon,
             [e.extras.get(SEGMENT_KEY) for e in self.episodes],
+            [e.extras.get(REACH_KEY) for e in self.episodes],
         )
         self.sample_transforms = self.transforms.of_stage("sample")
         # The proprio "state" that layouts concatenate (LeRobot's observation.state, ACT's qpos): the

@@ -32,8 +32,12 @@ class WindowIndex:
         obs_horizon: int = 1,
         action_horizon: int = 1,
         segments: list[np.ndarray | None] | None = None,
+        reach: list[np.ndarray | None] | None = None,
     ) -> None:
-        """`segments[e]`: (T_e,) segment ids of episode e (a window never spans a change), or None."""
+        """`segments[e]`: (T_e,) segment ids of episode e (a window never spans a change), or None.
+        `reach[e]`: (T_e,) the last step each step's action chunk may hold, where it differs from the
+        segment's end (a counterfactual drawn with a lead: its actions stay valid past a cut that only
+        its frames must respect), or None."""
         if obs_horizon < 1 or action_horizon < 1:
             raise ValueError(
                 f"obs_horizon and action_horizon must be >= 1, got {obs_horizon}, {action_horizon}"
@@ -65,6 +69,14 @@ class WindowIndex:
             which = np.searchsorted(starts, np.arange(n), side="right") - 1
             first.append(starts[which])
             last.append(ends[which])
+        for e, n in enumerate(self.lengths):
+            r = None if reach is None else reach[e]
+            if r is None:
+                continue
+            r = np.asarray(r, dtype=np.int64).reshape(-1)
+            if len(r) != n or np.any(r < np.arange(n)) or np.any(r > n - 1):
+                raise ValueError(f"episode {e}: action reach must hold {n} steps in [t, {n - 1}]")
+            last[e] = r
         self._first = np.concatenate(first)
         self._last = np.concatenate(last)
 

@@ -64,6 +64,7 @@ class CausalResample:
         coherent: bool = True,
         gripper: bool = True,
         gripper_openings: str = "same_phase",
+        lead: int = 0,
     ) -> None:
         """`validate=False, coherent=False` is the paper's CoDA baseline (Pitis et al. 2020, as RoCoDA
         compares with it): every step's independent partitions are drawn afresh from a random donor at the
@@ -80,7 +81,15 @@ class CausalResample:
         other demos (the same set in every process and epoch), instead of from all of them. An online draw
         settles each (source segment, partition, donor) it meets in MuJoCo once; with hundreds of demos
         nearly every item meets a new one, while with a bounded set they number at most sources x segments
-        x partitions x `donors_per_source` and are settled once, up front where few enough."""
+        x partitions x `donors_per_source` and are settled once, up front where few enough.
+
+        `lead` (episode mode): a resampled object, or finger opening, gives way to the source's own state
+        this many steps before the source's arm acts on it (touches it, or enters a phase where it
+        depends on the arm). A counterfactual episode is cut where an object changes origin, and the
+        Dataset pads an action chunk at a cut; without a lead every cut falls on a grasp or a placement,
+        so no chunk of a counterfactual item holds one. With `lead` = the Dataset's `action_horizon` - 1,
+        the items before each grasp show the source's own scene, and their chunks run through it. Online
+        draws need none: each is validated through its own chunk (`through`)."""
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
         if num_per_episode < 1:
@@ -115,6 +124,14 @@ class CausalResample:
                 f"gripper_openings must be one of {list(GRIPPER_OPENINGS)}, got {gripper_openings!r}"
             )
         self.gripper_openings = gripper_openings
+        if isinstance(lead, bool) or not isinstance(lead, int) or lead < 0:
+            raise ValueError(f"lead must be a non-negative integer (steps), got {lead!r}")
+        if lead and mode != "episode":
+            raise ValueError(
+                "lead applies to mode='episode'; an online draw is validated through its item's action "
+                "chunk (`through`) instead"
+            )
+        self.lead = lead
         self._bound: _Bound | None = None
         # Settle verdicts by (source, segment, partition, donor): kept on the transform (and pickled with
         # it) so that DataLoader workers start from what the main process computed.
@@ -148,6 +165,7 @@ class CausalResample:
             # Only when set: the caches made before the option existed stay valid.
             **({} if self.donors_per_source is None else {"donors_per_source": self.donors_per_source}),
             **({} if self.gripper_openings == "same_phase" else {"gripper_openings": self.gripper_openings}),
+            **({"lead": self.lead} if self.lead else {}),
             # Inferred graphs are each demo's own (since 2026-12-18; before, their union over the demos).
             **({"graphs": "per_demo"} if self._per_demo_graphs else {}),
         }
@@ -398,6 +416,7 @@ class _Bound:
             gripper=t.gripper and t.coherent and t.validate,
             gripper_openings=t.gripper_openings,
             settle_cache=t._settles,
+            lead=t.lead,
         )
 
     def precompute_settles(self, limit: int = SETTLE_PRECOMPUTE_LIMIT) -> int:
