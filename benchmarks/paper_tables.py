@@ -582,17 +582,41 @@ def mean_std(values: list[float]) -> str:
 BEFORE_FIX = "_before_fix"  # the suffix of a table's section and pictures from the earlier counterfactuals
 
 
+def has_counterfactuals(table_name: str, row: str) -> bool:
+    return any(t["name"] == "CausalResample" for t in TABLES[table_name]["rows"].get(row, []))
+
+
+def stands_for(record: dict, profile: dict) -> bool:
+    """Whether a record made before the counterfactuals' fix stands for `profile` (one with today's
+    counterfactuals): its row has none, so its data, training and checkpoint are what they would be now,
+    and its profile differs from this one only in the counterfactuals' version."""
+    if "counterfactuals" not in profile or "counterfactuals" in record["profile"]:
+        return False
+    if record["table"] not in TABLES or has_counterfactuals(record["table"], record["row"]):
+        return False
+    if record["row"] not in TABLES[record["table"]]["rows"]:
+        return False
+    return record["profile"] == {k: v for k, v in profile.items() if k != "counterfactuals"}
+
+
 def profile_groups(recs: list[dict]) -> list[tuple[str, list[dict]]]:
     """A table's records as the report shows them: ("", the current profile's records) and, where that
     profile has counterfactuals of the current version and the table has records of the same profile
     made before the counterfactuals' fix, (BEFORE_FIX, those). The current profile: that of the latest
-    record with today's counterfactuals, else that of the latest record (one profile per section)."""
+    record with today's counterfactuals, else that of the latest record (one profile per section). The
+    current group takes the earlier records of rows without counterfactuals (`stands_for`) where it has
+    none of its own for that (row, seed); they are marked `carried`."""
     if not recs:
         return []
     pool = [r for r in recs if r["profile"].get("counterfactuals") == COUNTERFACTUALS] or recs
     current = [r for r in pool if r["profile_digest"] == pool[-1]["profile_digest"]]
-    groups = [("", current)]
     prof = current[0]["profile"]
+    own = {(r["row"], r["seed"]) for r in current}
+    carried: dict[tuple[str, int], dict] = {}
+    for r in recs:
+        if (r["row"], r["seed"]) not in own and stands_for(r, prof):
+            carried[r["row"], r["seed"]] = {**r, "carried": True}  # the latest of each (row, seed)
+    groups = [("", current + list(carried.values()))]
     if "counterfactuals" in prof:
         earlier = {k: v for k, v in prof.items() if k != "counterfactuals"}
         before = [r for r in recs if r["profile"] == earlier]
@@ -657,7 +681,8 @@ def _table_section(name: str, spec: dict, recs: list[dict], suffix: str) -> tupl
         rate = float(np.mean([r["eval"]["in_distribution"]["success_rate"] for r in rr]))
         success.append((row, 100 * rate))
         reached[row] = {sig: _signal_pct(rr, sig) for sig in signals}
-    prof = recs[0]["profile"]
+    prof = recs[0]["profile"]  # a record of the section's own profile (`profile_groups` puts them first)
+    carried = [row for row in spec["rows"] if any(r.get("carried") and r["row"] == row for r in recs)]
     backbone = "per-row" if "row_policy" in spec else prof["policy"].get("backbone", "grid")
     backbone += " backbone"
     if backbone == "keypoints backbone":
@@ -682,6 +707,13 @@ def _table_section(name: str, spec: dict, recs: list[dict], suffix: str) -> tupl
         + f"{prof['rollouts']} rollouts per (row, seed)"
         + ". Success: task success at any step of the horizon; the last checkpoint. "
         + CELL_NOTE
+        + (
+            f"Rows without counterfactuals ({', '.join(carried)}) are shown, where this profile has no "
+            "record of their own for a seed, by their records from before the counterfactuals' fix of "
+            "2026-12-21: their data, training and checkpoints are the same.\n\n"
+            if carried
+            else ""
+        )
         + _machines_line(recs)
         + table(header, rows)
     )
@@ -836,8 +868,19 @@ def main() -> None:
             prof = table_profile(name, profile, args)
             for seed in (int(s) for s in args.seeds.split(",")):
                 for row in rows:
-                    done = {(r["table"], r["row"], r["seed"], r["profile_digest"]) for r in read_store(store)}
+                    records = read_store(store)
+                    done = {(r["table"], r["row"], r["seed"], r["profile_digest"]) for r in records}
                     if (name, row, seed, digest(prof)) in done:
+                        continue
+                    if any(
+                        (r["table"], r["row"], r["seed"], r.get("device")) == (name, row, seed, args.device)
+                        and stands_for(r, prof)
+                        for r in records
+                    ):
+                        print(
+                            f"{name}/{row}/seed{seed}: no counterfactuals, "
+                            "its record from before the fix stands"
+                        )
                         continue
                     rec = run_one(name, row, seed, prof, args, store)
                     print(
