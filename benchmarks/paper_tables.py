@@ -588,8 +588,9 @@ def has_counterfactuals(table_name: str, row: str) -> bool:
 
 def stands_for(record: dict, profile: dict) -> bool:
     """Whether a record made before the counterfactuals' fix stands for `profile` (one with today's
-    counterfactuals): its row has none, so its data, training and checkpoint are what they would be now,
-    and its profile differs from this one only in the counterfactuals' version."""
+    counterfactuals): its row has none, so its configuration is what it would be now (on the host it was
+    trained on, the same checkpoint), and its profile differs from this one only in the counterfactuals'
+    version."""
     if "counterfactuals" not in profile or "counterfactuals" in record["profile"]:
         return False
     if record["table"] not in TABLES or has_counterfactuals(record["table"], record["row"]):
@@ -710,7 +711,9 @@ def _table_section(name: str, spec: dict, recs: list[dict], suffix: str) -> tupl
         + (
             f"Rows without counterfactuals ({', '.join(carried)}) are shown, where this profile has no "
             "record of their own for a seed, by their records from before the counterfactuals' fix of "
-            "2026-12-21: their data, training and checkpoints are the same.\n\n"
+            "2026-12-21: the same configuration, which that fix did not change (trained again on "
+            "another host, a row differs by that host's arithmetic: 50_plain seed 0 of scaling_lowdim "
+            "grasped the first cube in 32 % instead of 34 %).\n\n"
             if carried
             else ""
         )
