@@ -64,8 +64,13 @@ PROFILE = {
 SE3 = {"name": "SE3Retarget"}
 # Counterfactual episodes drawn once and cached (2 per SE3 demo), not online: on pick_place an online draw
 # settles each resampled partition in MuJoCo for every item, and the one DataLoader worker a 2-core
-# machine can spare then trains at 0.5 steps/s.
-CAUSAL = [{"name": "CausalResample", "num_per_episode": 2}]
+# machine can spare then trains at 0.5 steps/s. Drawn with a lead of the chunk less one (what a Dataset
+# sets by default; written out so that a row says what it trained on): what a donor gave is handed back
+# to the source's own state a chunk before the arm acts on it. Until 2026-12-21 there was none, and no
+# counterfactual item's chunk held a grasp (`lead_lowdim` below; docs/causal.md).
+LEAD = PROFILE["policy"]["chunk"] - 1
+CAUSAL = [{"name": "CausalResample", "num_per_episode": 2, "lead": LEAD}]
+NO_LEAD = {**CAUSAL[0], "lead": 0}
 # Image policies: the spatial-softmax backbone (on pick_place's 10 demos, 3,000 steps from scratch, 36 % of
 # 50 rollouts where the grid backbone had 2 %), one token per camera and 6,000 steps: at the cost of 3,000
 # steps with one token per keypoint, the 200 SE3 demos were learnt (44 % instead of 2 %; docs/results.md).
@@ -243,12 +248,10 @@ TABLES["offsets_lowdim"] = {
     "row_policy": {"200_offsets": OFFSETS},
 }
 
-# Not the paper's: counterfactual episodes drawn with a lead (`CausalResample(lead=...)`): what a donor
-# gave is handed back to the source's own state a chunk before the arm acts on it, and the chunks run on
-# past the episode's cuts, so that the counterfactual items' chunks hold the grasps and releases (without
-# a lead none holds a grasp: benchmarks/chunk_coverage.py). Beside the same rows without it (the twins of
-# scaling_lowdim's 200_causal and 200_plain and main_lowdim's rocoda_wo_visual).
-LEAD = PROFILE["policy"]["chunk"] - 1
+# Not the paper's: counterfactual episodes drawn with and without the lead (`CausalResample(lead=...)`):
+# with it, what a donor gave is handed back to the source's own state a chunk before the arm acts on it,
+# and the chunks run on past the episode's cuts, so that the counterfactual items' chunks hold the grasps
+# and releases (without it none holds a grasp: benchmarks/chunk_coverage.py).
 TABLES["lead_lowdim"] = {
     "task": "stack_three",
     "cameras": [],
@@ -256,10 +259,10 @@ TABLES["lead_lowdim"] = {
     "profile": {"steps": 6000},
     "rows": {
         "200_plain": [se3(200)],
-        "200_causal": [se3(200), *CAUSAL],
-        "200_causal_lead": [se3(200), {**CAUSAL[0], "lead": LEAD}],
-        "200_causal_noise": [se3(200), *CAUSAL, NOISE],
-        "200_causal_lead_noise": [se3(200), {**CAUSAL[0], "lead": LEAD}, NOISE],
+        "200_causal": [se3(200), NO_LEAD],
+        "200_causal_lead": [se3(200), *CAUSAL],
+        "200_causal_noise": [se3(200), NO_LEAD, NOISE],
+        "200_causal_lead_noise": [se3(200), *CAUSAL, NOISE],
     },
 }
 
@@ -380,7 +383,7 @@ def table_profile(name: str, profile: dict, args) -> dict:
         p["forced_miss"] = {"distance": 0.08, "near": 0.05, "counted": "after the miss"}
     entries = [t for r in spec["rows"].values() for t in r]
     if any(t["name"] == "CausalResample" and t.get("mode") != "online" for t in entries):
-        p["causal"] = {"mode": "episode", "num_per_episode": CAUSAL[0]["num_per_episode"]}
+        p["causal"] = {"mode": "episode", "num_per_episode": CAUSAL[0]["num_per_episode"], "lead": LEAD}
     if any(t["name"] == "CausalResample" for t in entries):
         p["counterfactuals"] = COUNTERFACTUALS
     return p
@@ -456,8 +459,8 @@ def trained_twin(records: list[dict], table_name: str, row: str, seed: int, cfg,
     data, policy and steps (scaling_lowdim's 200_plain is main_lowdim's mimicgen). Training is
     deterministic, so that checkpoint is evaluated instead of trained again; this one's own record first.
     A row with counterfactuals takes only a run whose counterfactuals were made as they are now (the same
-    config can have given other data before a fix to CausalResample)."""
-    want = json.loads(json.dumps(cfg.to_dict()))  # as train() wrote it
+    config can have given other data before a fix to CausalResample), with the same lead."""
+    want = _explicit_lead(json.loads(json.dumps(cfg.to_dict())), LEAD)  # as train() wrote it
     counterfactual = any(t.get("name") == "CausalResample" for t in want.get("pipeline", []))
     own = [r for r in records if (r["table"], r["row"]) == (table_name, row)]
     others = [r for r in records if (r["table"], r["row"]) != (table_name, row)]
@@ -467,14 +470,25 @@ def trained_twin(records: list[dict], table_name: str, row: str, seed: int, cfg,
         if counterfactual and r["profile"].get("counterfactuals") != COUNTERFACTUALS:
             continue
         run = Path(r["run_dir"])
+        # Until the lead came (the profile says so), an episode-mode CausalResample without one had none.
+        unset = LEAD if "lead" in r["profile"].get("causal", {}) else 0
         try:
-            same = json.loads((run / "config.json").read_text()) == want
+            same = _explicit_lead(json.loads((run / "config.json").read_text()), unset) == want
             summary = json.loads((run / "summary.json").read_text())
         except (OSError, ValueError):
             continue
         if same and summary.get("steps") == cfg.steps and Path(summary.get("checkpoint", "")).is_file():
             return {**r, "summary": summary}
     return None
+
+
+def _explicit_lead(config: dict, unset: int) -> dict:
+    """A run config with every episode-mode CausalResample's lead written out (`unset` where it has none:
+    what the library drew with when the run was made)."""
+    for t in config.get("pipeline", []):
+        if t.get("name") == "CausalResample" and t.get("mode", "episode") == "episode":
+            t.setdefault("lead", unset)
+    return config
 
 
 def logged_training_seconds(run_dir: Path) -> float:
@@ -587,29 +601,48 @@ def has_counterfactuals(table_name: str, row: str) -> bool:
 
 
 def stands_for(record: dict, profile: dict) -> bool:
-    """Whether a record made before the counterfactuals' fix stands for `profile` (one with today's
-    counterfactuals): its row has none, so its configuration is what it would be now (on the host it was
-    trained on, the same checkpoint), and its profile differs from this one only in the counterfactuals'
-    version."""
-    if "counterfactuals" not in profile or "counterfactuals" in record["profile"]:
+    """Whether a record of another profile stands for `profile`: its row has no counterfactuals, so its
+    configuration is what it would be now (on the host it was trained on, the same checkpoint), and the
+    profiles differ only in how counterfactuals are made (`CF_KEYS`)."""
+    if record["profile"] == profile or record["table"] not in TABLES:
         return False
-    if record["table"] not in TABLES or has_counterfactuals(record["table"], record["row"]):
+    if record["row"] not in TABLES[record["table"]]["rows"] or has_counterfactuals(
+        record["table"], record["row"]
+    ):
         return False
-    if record["row"] not in TABLES[record["table"]]["rows"]:
-        return False
-    return record["profile"] == {k: v for k, v in profile.items() if k != "counterfactuals"}
+    return _without_cf(record["profile"]) == _without_cf(profile)
+
+
+CF_KEYS = ("counterfactuals", "causal")  # the profile's settings that only counterfactual rows read
+WITHOUT_LEAD = (
+    "_without_lead"  # the suffix of a table's section and pictures from counterfactuals drawn without a lead
+)
+
+
+def _without_cf(profile: dict) -> dict:
+    return {k: v for k, v in profile.items() if k not in CF_KEYS}
+
+
+def _is_current(profile: dict) -> bool:
+    """Whether a profile's counterfactuals are made as they are now: today's version, with the lead."""
+    return profile.get("counterfactuals") == COUNTERFACTUALS and profile.get("causal", {}).get("lead") == LEAD
+
+
+def _earlier_suffix(profile: dict) -> str:
+    return BEFORE_FIX if "counterfactuals" not in profile else WITHOUT_LEAD
 
 
 def profile_groups(recs: list[dict]) -> list[tuple[str, list[dict]]]:
-    """A table's records as the report shows them: ("", the current profile's records) and, where that
-    profile has counterfactuals of the current version and the table has records of the same profile
-    made before the counterfactuals' fix, (BEFORE_FIX, those). The current profile: that of the latest
-    record with today's counterfactuals, else that of the latest record (one profile per section). The
-    current group takes the earlier records of rows without counterfactuals (`stands_for`) where it has
-    none of its own for that (row, seed); they are marked `carried`."""
+    """A table's records as the report shows them: ("", the current profile's records) and, for each
+    earlier way of making counterfactuals that the same profile has records of, (its suffix, those):
+    BEFORE_FIX (before the fix of 2026-12-21), WITHOUT_LEAD (after it, drawn without a lead). The current
+    profile: that of the latest record whose counterfactuals are made as now, else that of the latest
+    record (one profile per section). The current group takes the records of rows without
+    counterfactuals from those earlier profiles (`stands_for`) where it has none of its own for that
+    (row, seed); they are marked `carried`."""
     if not recs:
         return []
-    pool = [r for r in recs if r["profile"].get("counterfactuals") == COUNTERFACTUALS] or recs
+    pool = [r for r in recs if _is_current(r["profile"])] or recs
     current = [r for r in pool if r["profile_digest"] == pool[-1]["profile_digest"]]
     prof = current[0]["profile"]
     own = {(r["row"], r["seed"]) for r in current}
@@ -619,10 +652,13 @@ def profile_groups(recs: list[dict]) -> list[tuple[str, list[dict]]]:
             carried[r["row"], r["seed"]] = {**r, "carried": True}  # the latest of each (row, seed)
     groups = [("", current + list(carried.values()))]
     if "counterfactuals" in prof:
-        earlier = {k: v for k, v in prof.items() if k != "counterfactuals"}
-        before = [r for r in recs if r["profile"] == earlier]
-        if before:
-            groups.append((BEFORE_FIX, before))
+        earlier: dict[str, list[dict]] = {}
+        for r in recs:
+            if r["profile"] != prof and _without_cf(r["profile"]) == _without_cf(prof):
+                earlier.setdefault(_earlier_suffix(r["profile"]), []).append(r)
+        for suffix in (WITHOUT_LEAD, BEFORE_FIX):
+            if earlier.get(suffix):
+                groups.append((suffix, earlier[suffix]))
     return groups
 
 
@@ -695,6 +731,11 @@ def _table_section(name: str, spec: dict, recs: list[dict], suffix: str) -> tupl
             ", on the counterfactuals made before the fix of 2026-12-21 (a released cube was taken "
             "out of the closed hand; docs/causal.md)"
         )
+    elif suffix == WITHOUT_LEAD:
+        title += (
+            ", on counterfactuals drawn without a lead (2026-12-21, after the fix: no counterfactual "
+            "item's chunk held a grasp; docs/causal.md)"
+        )
     part = (
         title + "\n\n"
         f"Profile: ACT d_model {prof['policy']['d_model']}, chunk {prof['policy']['chunk']}, "
@@ -710,8 +751,8 @@ def _table_section(name: str, spec: dict, recs: list[dict], suffix: str) -> tupl
         + CELL_NOTE
         + (
             f"Rows without counterfactuals ({', '.join(carried)}) are shown, where this profile has no "
-            "record of their own for a seed, by their records from before the counterfactuals' fix of "
-            "2026-12-21: the same configuration, which that fix did not change (trained again on "
+            "record of their own for a seed, by their records from before the counterfactuals' fix or "
+            "lead of 2026-12-21: the same configuration, which neither changed (trained again on "
             "another host, a row differs by that host's arithmetic: 50_plain seed 0 of scaling_lowdim "
             "grasped the first cube in 32 % instead of 34 %).\n\n"
             if carried
@@ -783,7 +824,10 @@ def _scaling_curve(name: str, spec: dict, recs: list[dict], suffix: str) -> Path
                 (f"{kind}: success, paper", [paper.get(f"{n}_{kind}") for n in sizes], colour, "dashed")
             )
     policy = "low-dim" if not spec["cameras"] else "image"
-    before = ", counterfactuals before the fix" if suffix == BEFORE_FIX else ""
+    before = {
+        BEFORE_FIX: ", counterfactuals before the fix",
+        WITHOUT_LEAD: ", counterfactuals without a lead",
+    }.get(suffix, "")
     return line_chart(
         f"paper_{name}_curve{suffix}",
         f"{name} ({spec['task']}, {policy} ACT{before}): in-distribution % against source demos",

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from rocoda_torch.causal.output import SEGMENT_KEY
+from rocoda_torch.causal.output import REACH_KEY, SEGMENT_KEY
 from rocoda_torch.datasets import AugmentedDemoDataset
 from rocoda_torch.io import read_robomimic, write_robomimic
 from rocoda_torch.sim.boundary import make_env
@@ -55,10 +55,12 @@ def in_segment(steps: np.ndarray, ids: np.ndarray, t: int) -> np.ndarray:
 
 
 def test_episode_counterfactuals_record_their_cuts_and_windows_respect_them(stack, env, tmp_path):
+    """Without a lead, every frame stack and action chunk stops at a cut (with one, the default in a
+    Dataset, only the frame stacks do: see the lead's test below)."""
     bound = largest_recorded_step(env, stack)
     ds = AugmentedDemoDataset(
         stack,
-        [CausalResample(num_per_episode=2)],
+        [CausalResample(num_per_episode=2, lead=0)],
         cameras=[],
         obs_horizon=OBS,
         action_horizon=ACT,
@@ -336,6 +338,10 @@ def test_a_lead_gives_the_scene_back_before_the_arm_acts_and_chunks_hold_the_gra
             c[2] += bool(w.action_is_pad.any())
             if not made or k == 0:
                 continue
+            # Frame stacks still stop at the cuts; the chunk where its reach says.
+            ids = np.asarray(ep.extras[SEGMENT_KEY])
+            assert np.array_equal(w.obs_is_pad, ~in_segment(np.arange(w.t - OBS + 1, w.t + 1), ids, w.t))
+            assert np.array_equal(w.action_is_pad, np.arange(w.t, w.t + ACT) > ep.extras[REACH_KEY][w.t])
             src = stack[ep.provenance.source_demo]
             state, own = np.asarray(ep.states)[w.t], np.asarray(src.states)[w.t]
             pos, own_pos = object_positions(env, state)[0], object_positions(env, own)[0]
@@ -353,10 +359,22 @@ def test_a_lead_gives_the_scene_back_before_the_arm_acts_and_chunks_hold_the_gra
                 for ahead in (range(w.t, w.t + lead + 1), steps):
                     assert not any(touching[src.name][u] for u in ahead if u < len(src)), (ep.name, w.t)
         rates[k] = {origin: (grasps / n, padded / n) for origin, (n, grasps, padded) in counts.items()}
+        if k:  # other tools read the reach from the file
+            made = next(e for e in episodes if e.provenance.augmentation == "CausalResample")
+            write_robomimic(ds.episodes, tmp_path / "lead.hdf5")
+            back = read_robomimic(tmp_path / "lead.hdf5")[made.name].extras[REACH_KEY]
+            assert np.array_equal(back, made.extras[REACH_KEY])
         assert k == 0 or resampled > 100 * len(stack)
+    # The default: a Dataset draws with its chunk's lead; on its own, the transform with none.
+    auto = CausalResample(num_per_episode=2)
+    assert "lead" not in auto.config()
+    AugmentedDemoDataset(
+        stack, [auto], cameras=[], obs_horizon=OBS, action_horizon=ACT, cache_dir=tmp_path, progress=False
+    )
+    assert auto.config() == CausalResample(num_per_episode=2, lead=lead).config()
     with pytest.raises(ValueError, match="lead applies to mode='episode'"):
         CausalResample(mode="online", lead=lead)
-    with pytest.raises(ValueError, match="lead must be a non-negative integer"):
+    with pytest.raises(ValueError, match="lead must be None or a non-negative integer"):
         CausalResample(lead=-1)
     grasps, padded = rates[lead]["recorded"]
     assert grasps > 0 and rates[0]["recorded"] == (grasps, padded)

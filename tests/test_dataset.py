@@ -70,20 +70,22 @@ def test_second_construction_reuses_and_a_changed_config_rebuilds(built, demos, 
 
     monkeypatch.setattr(SE3Retarget, "generate", refuse)
     monkeypatch.setattr(CausalResample, "generate", refuse)
-    again = AugmentedDemoDataset(
-        demos, pipeline(), cameras=["agentview"], image_size=SIZE, cache_dir=cache, progress=False
-    )
+    kw = {"cameras": ["agentview"], "image_size": SIZE, "cache_dir": cache, "progress": False}
+    again = AugmentedDemoDataset(demos, pipeline(), obs_horizon=2, action_horizon=4, **kw)
     assert again.cache.dir == ds.cache.dir
     for a, b in zip(again.episodes, ds.episodes, strict=True):
         assert np.array_equal(a.states, b.states)
     with pytest.raises(AssertionError, match="generated again"):
-        AugmentedDemoDataset(demos, pipeline(num=3), cameras=["agentview"], cache_dir=cache, progress=False)
+        AugmentedDemoDataset(demos, pipeline(num=3), obs_horizon=2, action_horizon=4, **kw)
+    # The counterfactual episodes are drawn for the chunk length (their lead): another one, other episodes.
+    with pytest.raises(AssertionError, match="generated again"):
+        AugmentedDemoDataset(demos, pipeline(), obs_horizon=2, action_horizon=8, **kw)
 
 
 def test_a_shorter_pipelines_cache_shares_its_stages_both_ways(built, demos, tmp_path):
     ds, _ = built  # the same episode stages, built on their own in another cache
     two = [SE3Retarget(4), CausalResample(num_per_episode=1)]
-    kw = {"progress": False}
+    kw = {"progress": False, "obs_horizon": 2, "action_horizon": 4}  # `built`'s chunk: the same lead
     # The MimicGen-style pipeline first: the longer one takes its SE3Retarget stage from it.
     short = AugmentedDemoDataset(demos, two[:1], cache_dir=tmp_path / "a", **kw)
     long = AugmentedDemoDataset(demos, two, cache_dir=tmp_path / "a", **kw)

@@ -85,6 +85,7 @@ class AugmentedDemoDataset(Dataset):
         self._table_cache: _Table | None = None
         self._frames: np.ndarray | None = None  # this process's render buffer
         self.seed = int(seed)
+        self._action_horizon = int(action_horizon)
         # In shared memory, so that `set_epoch` in the main process reaches persistent DataLoader workers
         # (each holds its own copy of the Dataset, made when it started).
         self._epoch = torch.zeros(1, dtype=torch.int64).share_memory_()
@@ -163,6 +164,10 @@ class AugmentedDemoDataset(Dataset):
         self, source: EpisodeSet, cache_dir, num_workers: int, progress: bool, backend: Backend | None = None
     ) -> tuple[EpisodeSet, list[dict[str, Any]]]:
         stages = self.transforms.of_stage("episode")
+        for t in stages:
+            fit = getattr(t, "for_action_horizon", None)
+            if fit is not None:  # counterfactual episodes drawn for this chunk length (CausalResample)
+                fit(self._action_horizon)
         configs = [t.config() for t in stages]
         source_print = fingerprint(source)
         key = cache_key(source_print, configs, self.seed)

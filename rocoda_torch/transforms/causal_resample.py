@@ -64,7 +64,7 @@ class CausalResample:
         coherent: bool = True,
         gripper: bool = True,
         gripper_openings: str = "same_phase",
-        lead: int = 0,
+        lead: int | None = None,
     ) -> None:
         """`validate=False, coherent=False` is the paper's CoDA baseline (Pitis et al. 2020, as RoCoDA
         compares with it): every step's independent partitions are drawn afresh from a random donor at the
@@ -87,9 +87,11 @@ class CausalResample:
         this many steps before the source's arm acts on it (touches it, or enters a phase where it
         depends on the arm). A counterfactual episode is cut where an object changes origin, and the
         Dataset pads an action chunk at a cut; without a lead every cut falls on a grasp or a placement,
-        so no chunk of a counterfactual item holds one. With `lead` = the Dataset's `action_horizon` - 1,
-        the items before each grasp show the source's own scene, and their chunks run through it. Online
-        draws need none: each is validated through its own chunk (`through`)."""
+        so no chunk of a counterfactual item holds one. With a lead of the Dataset's `action_horizon` - 1,
+        the items before each grasp show the source's own scene, and their chunks run through it (and on
+        past the cuts, where nothing shown from a donor matters to the arm). None, the default: that
+        lead in an `AugmentedDemoDataset` (`for_action_horizon`), 0 on its own (`generate`). Online draws
+        need none: each is validated through its own chunk (`through`)."""
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
         if num_per_episode < 1:
@@ -124,18 +126,35 @@ class CausalResample:
                 f"gripper_openings must be one of {list(GRIPPER_OPENINGS)}, got {gripper_openings!r}"
             )
         self.gripper_openings = gripper_openings
-        if isinstance(lead, bool) or not isinstance(lead, int) or lead < 0:
-            raise ValueError(f"lead must be a non-negative integer (steps), got {lead!r}")
+        if lead is not None and (isinstance(lead, bool) or not isinstance(lead, int) or lead < 0):
+            raise ValueError(f"lead must be None or a non-negative integer (steps), got {lead!r}")
         if lead and mode != "episode":
             raise ValueError(
                 "lead applies to mode='episode'; an online draw is validated through its item's action "
                 "chunk (`through`) instead"
             )
         self.lead = lead
+        self._horizon_lead = 0  # the lead `lead=None` stands for (`for_action_horizon`)
         self._bound: _Bound | None = None
         # Settle verdicts by (source, segment, partition, donor): kept on the transform (and pickled with
         # it) so that DataLoader workers start from what the main process computed.
         self._settles: dict = {}
+
+    @property
+    def effective_lead(self) -> int:
+        """The lead the episodes are drawn with: `lead`, or where it is None the one the Dataset set."""
+        if self.mode != "episode":
+            return 0
+        return self._horizon_lead if self.lead is None else self.lead
+
+    def for_action_horizon(self, action_horizon: int) -> CausalResample:
+        """Called by the Dataset before it draws: with `lead=None`, episodes are drawn with a lead of
+        `action_horizon` - 1, so that every training item's action chunk may hold the source's grasps and
+        releases. An explicit `lead` is kept."""
+        self._horizon_lead = max(0, int(action_horizon) - 1)
+        if self._bound is not None:
+            self._bound.sampler.lead = self.effective_lead
+        return self
 
     @property
     def stage(self) -> str:
@@ -165,7 +184,7 @@ class CausalResample:
             # Only when set: the caches made before the option existed stay valid.
             **({} if self.donors_per_source is None else {"donors_per_source": self.donors_per_source}),
             **({} if self.gripper_openings == "same_phase" else {"gripper_openings": self.gripper_openings}),
-            **({"lead": self.lead} if self.lead else {}),
+            **({"lead": self.effective_lead} if self.effective_lead else {}),
             # Inferred graphs are each demo's own (since 2026-12-18; before, their union over the demos).
             **({"graphs": "per_demo"} if self._per_demo_graphs else {}),
         }
@@ -416,7 +435,7 @@ class _Bound:
             gripper=t.gripper and t.coherent and t.validate,
             gripper_openings=t.gripper_openings,
             settle_cache=t._settles,
-            lead=t.lead,
+            lead=t.effective_lead,
         )
 
     def precompute_settles(self, limit: int = SETTLE_PRECOMPUTE_LIMIT) -> int:
