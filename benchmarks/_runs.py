@@ -90,13 +90,12 @@ def per_checkpoint(fn, jobs: list[tuple], workers: int) -> list:
 def training_episodes(ckpt: dict, count: int):
     """(a task environment, the first `count` training episodes) of a loaded checkpoint's data, rebuilt from
     its config (the cache serves it). Close `env.scene` when done."""
-    from rocoda_torch.eval.config import TrainConfig
-    from rocoda_torch.eval.train import build_dataset
+    from rocoda_torch.eval.train import build_dataset, trained_config
     from rocoda_torch.sim.task_env import TaskEnv
     from rocoda_torch.sim.tasks import make_task
 
     info = ckpt["data"]
-    cfg = TrainConfig.from_dict(ckpt["train_config"], where="<checkpoint>")
+    cfg = trained_config(ckpt)
     episodes = list(build_dataset(cfg, progress=False).episodes)[:count]
     env = TaskEnv(make_task(info["task"], **info["task_config"]), action_kind=info["action_kind"])
     return env, episodes

@@ -26,8 +26,7 @@ import numpy as np
 from _report import report, table
 from _runs import run_label, shown
 
-from rocoda_torch.eval.config import TrainConfig
-from rocoda_torch.eval.train import build_dataset, load_checkpoint
+from rocoda_torch.eval.train import build_dataset, load_checkpoint, trained_config
 
 
 def coverage(path: str, limit: int | None) -> tuple[dict[str, list[int]], int]:
@@ -36,7 +35,7 @@ def coverage(path: str, limit: int | None) -> tuple[dict[str, list[int]], int]:
     when None). An item shows another demo's state where its step's state differs from its source
     episode's (counterfactuals: an object or a finger opening taken from a donor)."""
     ckpt = load_checkpoint(path)
-    cfg = TrainConfig.from_dict(ckpt["train_config"], where=path)
+    cfg = trained_config(ckpt, where=path)
     ds = build_dataset(cfg, progress=False)
     episodes = list(ds.episodes)
     by_name = {e.name: e for e in episodes}

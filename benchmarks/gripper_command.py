@@ -27,15 +27,14 @@ import torch
 from _report import report, table
 from _runs import run_label, shown
 
-from rocoda_torch.eval.config import TrainConfig
-from rocoda_torch.eval.train import build_dataset, load_checkpoint, policy_from_checkpoint
+from rocoda_torch.eval.train import build_dataset, load_checkpoint, policy_from_checkpoint, trained_config
 
 
 def commands_at_release(path: str, per_origin: int) -> dict[str, tuple[list[float], list[float]]]:
     """origin -> (own chunk's first gripper command, mean of the earlier chunks' commands for that step)
     at each read episode's first opening command."""
     ckpt = load_checkpoint(path)
-    cfg = TrainConfig.from_dict(ckpt["train_config"], where=path)
+    cfg = trained_config(ckpt, where=path)
     ds = build_dataset(cfg, progress=False)
     ds.sample_transforms = []  # the states as recorded: no proprio noise
     policy = policy_from_checkpoint(ckpt).eval()

@@ -126,6 +126,30 @@ def test_a_run_folder_written_before_a_config_key_existed_resumes(tmp_path, trai
     assert summary["steps"] == 40
 
 
+def test_a_run_writes_the_lead_its_counterfactuals_are_drawn_with(tmp_path):
+    """An episode-mode CausalResample given no lead is drawn with the chunk's less one (as a Dataset
+    draws it), and the run folder and checkpoint write it out; a config stored before leads existed,
+    without one, was drawn without one: read so, and not resumed on other data."""
+    from rocoda_torch.causal.output import REACH_KEY
+    from rocoda_torch.eval.train import build_dataset, checkpoints, trained_config
+
+    cfg = small_config(tmp_path, pipeline=[{"name": "CausalResample", "num_per_episode": 1}], steps=2)
+    run = tmp_path / "run"
+    train(cfg, run, progress=False)
+    assert json.loads((run / "config.json").read_text())["pipeline"][0]["lead"] == 7  # chunk 8
+    ckpt = load_checkpoint(checkpoints(run)[-1])
+    assert ckpt["train_config"]["pipeline"][0]["lead"] == 7
+    made = [e for e in build_dataset(trained_config(ckpt), progress=False).episodes if REACH_KEY in e.extras]
+    assert len(made) == 3  # one counterfactual of each demo, drawn with the lead
+    old = {**ckpt, "train_config": {**ckpt["train_config"], "pipeline": [{"name": "CausalResample"}]}}
+    assert trained_config(old).pipeline[0]["lead"] == 0
+    stored = json.loads((run / "config.json").read_text())
+    del stored["pipeline"][0]["lead"]
+    (run / "config.json").write_text(json.dumps(stored))
+    with pytest.raises(ConfigError, match="different config"):
+        train(cfg, run, progress=False)
+
+
 def test_eval_command_reports_a_success_rate_and_the_same_seed_gives_the_same_result(trained, capsys):
     run, _ = trained
     ckpt = str(run / "checkpoints" / "step_0000040.pt")

@@ -136,6 +136,20 @@ class TrainConfig:
         if not isinstance(self.policy, dict) or self.policy.get("name") not in POLICIES:
             raise ConfigError(f"{w}: 'policy' must name one of {sorted(POLICIES)}, got {self.policy!r}")
 
+    def with_leads(self, unset: int | None = None) -> TrainConfig:
+        """This config with every episode-mode CausalResample's `lead` written out, so that what it
+        trains on does not hang on a default: `unset` where none is given (None: the policy's chunk less
+        one, what a Dataset draws with). A config stored before leads existed (a run folder's, a
+        checkpoint's) is read with `unset=0`: its counterfactuals were drawn without one."""
+        lead = max(0, int(self.policy.get("chunk", 20)) - 1) if unset is None else unset
+        pipeline = []
+        for entry in self.pipeline:
+            entry = dict(entry)
+            if entry.get("name") == "CausalResample" and entry.get("mode", "episode") == "episode":
+                entry.setdefault("lead", lead)
+            pipeline.append(entry)
+        return dataclasses.replace(self, pipeline=pipeline)
+
     def task_name(self) -> str | None:
         return self.source.get("task")
 

@@ -175,7 +175,13 @@ def _same_config(path: Path, cfg: TrainConfig) -> bool:
         stored = TrainConfig.from_dict(json.loads(path.read_text()), where=str(path))
     except (ConfigError, ValueError):
         return False
-    return stored.to_dict() == cfg.to_dict()
+    return stored.with_leads(0).to_dict() == cfg.to_dict()
+
+
+def trained_config(ckpt: Mapping[str, Any], where: str = "<checkpoint>") -> TrainConfig:
+    """The config a checkpoint was trained on, as the library would build its data now: a checkpoint
+    written before counterfactual leads existed drew its counterfactuals without one."""
+    return TrainConfig.from_dict(ckpt["train_config"], where=where).with_leads(0)
 
 
 def checkpoints(run_dir: Path) -> list[Path]:
@@ -245,6 +251,7 @@ def train(
         raise ConfigError(f"--out {str(run)!r} is an existing file, not a run folder")
     run.mkdir(parents=True, exist_ok=True)
     config_path = run / "config.json"
+    cfg = cfg.with_leads()  # what the data are made with, written out (a later default cannot change it)
     mine = json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
     if config_path.exists() and not _same_config(config_path, cfg):
         raise ConfigError(f"{run}: holds a run of a different config (its config.json); choose another --out")
