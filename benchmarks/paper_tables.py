@@ -470,10 +470,10 @@ def trained_twin(records: list[dict], table_name: str, row: str, seed: int, cfg,
         if counterfactual and r["profile"].get("counterfactuals") != COUNTERFACTUALS:
             continue
         run = Path(r["run_dir"])
-        # Until the lead came (the profile says so), an episode-mode CausalResample without one had none.
-        unset = LEAD if "lead" in r["profile"].get("causal", {}) else 0
+        # A run folder's config without a lead was written before leads existed: drawn without one. (Not
+        # the record's profile: a record of today's profile can have evaluated such an older run.)
         try:
-            same = _explicit_lead(json.loads((run / "config.json").read_text()), unset) == want
+            same = _explicit_lead(json.loads((run / "config.json").read_text()), 0) == want
             summary = json.loads((run / "summary.json").read_text())
         except (OSError, ValueError):
             continue
