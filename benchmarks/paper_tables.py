@@ -600,27 +600,33 @@ def has_counterfactuals(table_name: str, row: str) -> bool:
     return any(t["name"] == "CausalResample" for t in TABLES[table_name]["rows"].get(row, []))
 
 
+def earlier_profiles(profile: dict) -> dict[str, dict]:
+    """The same profile as it was before each change to how counterfactuals are made, by the suffix of
+    its report section: WITHOUT_LEAD (after the fix of 2026-12-21, drawn without a lead) and BEFORE_FIX
+    (before that fix). Empty for a profile without counterfactuals."""
+    if "counterfactuals" not in profile:
+        return {}
+    without_lead = copy.deepcopy(profile)
+    if "causal" in without_lead:
+        without_lead["causal"].pop("lead", None)
+    before_fix = {k: v for k, v in without_lead.items() if k != "counterfactuals"}
+    return {WITHOUT_LEAD: without_lead, BEFORE_FIX: before_fix}
+
+
 def stands_for(record: dict, profile: dict) -> bool:
-    """Whether a record of another profile stands for `profile`: its row has no counterfactuals, so its
-    configuration is what it would be now (on the host it was trained on, the same checkpoint), and the
-    profiles differ only in how counterfactuals are made (`CF_KEYS`)."""
-    if record["profile"] == profile or record["table"] not in TABLES:
+    """Whether a record of an earlier profile (`earlier_profiles`) stands for `profile`: its row has no
+    counterfactuals, so its configuration is what it would be now (on the host it was trained on, the
+    same checkpoint)."""
+    if record["table"] not in TABLES or record["row"] not in TABLES[record["table"]]["rows"]:
         return False
-    if record["row"] not in TABLES[record["table"]]["rows"] or has_counterfactuals(
-        record["table"], record["row"]
-    ):
+    if has_counterfactuals(record["table"], record["row"]):
         return False
-    return _without_cf(record["profile"]) == _without_cf(profile)
+    return record["profile"] != profile and record["profile"] in earlier_profiles(profile).values()
 
 
-CF_KEYS = ("counterfactuals", "causal")  # the profile's settings that only counterfactual rows read
 WITHOUT_LEAD = (
-    "_without_lead"  # the suffix of a table's section and pictures from counterfactuals drawn without a lead
+    "_without_lead"  # the suffix of a table's section and pictures from counterfactuals without a lead
 )
-
-
-def _without_cf(profile: dict) -> dict:
-    return {k: v for k, v in profile.items() if k not in CF_KEYS}
 
 
 def _is_current(profile: dict) -> bool:
@@ -628,18 +634,13 @@ def _is_current(profile: dict) -> bool:
     return profile.get("counterfactuals") == COUNTERFACTUALS and profile.get("causal", {}).get("lead") == LEAD
 
 
-def _earlier_suffix(profile: dict) -> str:
-    return BEFORE_FIX if "counterfactuals" not in profile else WITHOUT_LEAD
-
-
 def profile_groups(recs: list[dict]) -> list[tuple[str, list[dict]]]:
-    """A table's records as the report shows them: ("", the current profile's records) and, for each
-    earlier way of making counterfactuals that the same profile has records of, (its suffix, those):
-    BEFORE_FIX (before the fix of 2026-12-21), WITHOUT_LEAD (after it, drawn without a lead). The current
-    profile: that of the latest record whose counterfactuals are made as now, else that of the latest
-    record (one profile per section). The current group takes the records of rows without
-    counterfactuals from those earlier profiles (`stands_for`) where it has none of its own for that
-    (row, seed); they are marked `carried`."""
+    """A table's records as the report shows them: ("", the current profile's records) and, for each of
+    its earlier profiles that has records (`earlier_profiles`), (its suffix, those). The current profile:
+    that of the latest record whose counterfactuals are made as now, else that of the latest record (one
+    profile per section). The current group takes the records of rows without counterfactuals from the
+    earlier profiles (`stands_for`) where it has none of its own for that (row, seed); they are marked
+    `carried`."""
     if not recs:
         return []
     pool = [r for r in recs if _is_current(r["profile"])] or recs
@@ -651,14 +652,9 @@ def profile_groups(recs: list[dict]) -> list[tuple[str, list[dict]]]:
         if (r["row"], r["seed"]) not in own and stands_for(r, prof):
             carried[r["row"], r["seed"]] = {**r, "carried": True}  # the latest of each (row, seed)
     groups = [("", current + list(carried.values()))]
-    if "counterfactuals" in prof:
-        earlier: dict[str, list[dict]] = {}
-        for r in recs:
-            if r["profile"] != prof and _without_cf(r["profile"]) == _without_cf(prof):
-                earlier.setdefault(_earlier_suffix(r["profile"]), []).append(r)
-        for suffix in (WITHOUT_LEAD, BEFORE_FIX):
-            if earlier.get(suffix):
-                groups.append((suffix, earlier[suffix]))
+    for suffix, earlier in earlier_profiles(prof).items():
+        if earlier != prof and (group := [r for r in recs if r["profile"] == earlier]):
+            groups.append((suffix, group))
     return groups
 
 
