@@ -90,8 +90,9 @@ class CausalResample:
         so no chunk of a counterfactual item holds one. With a lead of the Dataset's `action_horizon` - 1,
         the items before each grasp show the source's own scene, and their chunks run through it (and on
         past the cuts, where nothing shown from a donor matters to the arm). None, the default: that
-        lead in an `AugmentedDemoDataset` (`for_action_horizon`), 0 on its own (`generate`). Online draws
-        need none: each is validated through its own chunk (`through`)."""
+        lead in an `AugmentedDemoDataset` (`for_action_horizon`, which sets it on this object: a later
+        `generate` of its own keeps the last Dataset's), 0 before any Dataset. Online draws need none:
+        each is validated through its own chunk (`through`)."""
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
         if num_per_episode < 1:
