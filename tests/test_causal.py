@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from raw_state import arm_object_contacts
 
 from rocoda_torch.causal.phases import debounce, gripper_phases, segment
 from rocoda_torch.causal.validate import CounterfactualValidator
@@ -282,8 +283,8 @@ def test_nothing_the_source_arm_touches_is_taken_out_of_its_hand(stack, stack_cf
     for ep in out:
         src = np.asarray(stack[ep.provenance.source_demo].states)
         for t, state in enumerate(np.asarray(ep.states)):
-            held = {b for _, b in _arm_object_contacts(m, d, src[t], root)}
-            assert held <= {b for _, b in _arm_object_contacts(m, d, state, root)}, (ep.name, t)
+            held = {b for _, b in arm_object_contacts(m, d, src[t], root)}
+            assert held <= {b for _, b in arm_object_contacts(m, d, state, root)}, (ep.name, t)
             held_steps += bool(held)
     assert held_steps > len(out) * 40  # each episode holds its two cubes for tens of steps
     # Online windows from the first opening command on (the phase after it; the first frames still hold
@@ -293,7 +294,7 @@ def test_nothing_the_source_arm_touches_is_taken_out_of_its_hand(stack, stack_cf
     demo = stack[0]
     closed = demo.actions[:, -1] > 0
     release = int(np.flatnonzero(closed[:-1] & ~closed[1:])[0]) + 1
-    assert _arm_object_contacts(m, d, np.asarray(demo.states)[release], root)
+    assert arm_object_contacts(m, d, np.asarray(demo.states)[release], root)
     later = list(range(release + 12, release + 16))
     assert any(
         not np.array_equal(cr.sample(demo.name, later, seed=0, epoch=0, index=k), demo.states[later])
@@ -303,8 +304,8 @@ def test_nothing_the_source_arm_touches_is_taken_out_of_its_hand(stack, stack_cf
     for k in range(6):
         states = cr.sample(demo.name, frames, seed=0, epoch=0, index=k)
         for f, state in zip(frames, states, strict=True):
-            held = {b for _, b in _arm_object_contacts(m, d, np.asarray(demo.states)[f], root)}
-            assert held <= {b for _, b in _arm_object_contacts(m, d, state, root)}, (k, f)
+            held = {b for _, b in arm_object_contacts(m, d, np.asarray(demo.states)[f], root)}
+            assert held <= {b for _, b in arm_object_contacts(m, d, state, root)}, (k, f)
 
 
 SUBTASK_OF_PHASE = {0: "grasp_green", 1: "stack_green", 2: "grasp_blue"}
@@ -418,22 +419,6 @@ def test_donors_per_source_bounds_where_partitions_come_from(stack):
         CausalResample(donors_per_source=0)
 
 
-def _arm_object_contacts(m, d, state, arm_root: int) -> set[tuple[int, int]]:
-    """(arm geom, object body) pairs in contact at a flat state, from MuJoCo alone."""
-    import mujoco
-
-    d.qpos[:] = state[1 : 1 + m.nq]
-    d.qvel[:] = state[1 + m.nq :]
-    mujoco.mj_forward(m, d)
-    free = {b for b in range(m.nbody) if m.body_jntnum[b] and m.jnt_type[m.body_jntadr[b]] == 0}
-    out = set()
-    for c in d.contact[: d.ncon]:
-        for g, other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
-            if m.body_rootid[m.geom_bodyid[g]] == arm_root and m.geom_bodyid[other] in free:
-                out.add((int(g), int(m.geom_bodyid[other])))
-    return out
-
-
 @pytest.mark.parametrize("openings", ["range", "any_phase"])
 def test_gripper_openings_from_other_phases_change_only_free_fingers(stack, openings):
     """With finger openings from any phase (or from open to fully closed): fingers change only at steps
@@ -459,8 +444,8 @@ def test_gripper_openings_from_other_phases_change_only_free_fingers(stack, open
             ep.actions, stack[ep.provenance.source_demo].actions
         )
         for t in np.flatnonzero(np.abs(states[:, q] - src[:, q]).max(1) > 1e-9):
-            assert not _arm_object_contacts(m, d, src[t], root)  # the source's arm touched no cube here
-            assert not _arm_object_contacts(m, d, states[t], root)
+            assert not arm_object_contacts(m, d, src[t], root)  # the source's arm touched no cube here
+            assert not arm_object_contacts(m, d, states[t], root)
             assert np.all(states[t, v] == 0.0)
             openings_seen.append(states[t, q])
     seen = np.array(openings_seen)

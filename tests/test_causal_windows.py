@@ -10,6 +10,7 @@ import json
 import mujoco
 import numpy as np
 import pytest
+from raw_state import acted_on
 
 from rocoda_torch.causal.output import REACH_KEY, SEGMENT_KEY
 from rocoda_torch.datasets import AugmentedDemoDataset
@@ -269,20 +270,6 @@ def test_online_items_never_show_an_object_teleport(stack, env):
     assert changed > len(ds) // 6  # most items are counterfactuals, and none of them jumps
 
 
-def _acted_on(m, d, state, arm_root: int) -> set[int]:
-    """Free bodies the arm touches at a flat state, and those touching what it touches (from MuJoCo)."""
-    d.qpos[:] = state[1 : 1 + m.nq]
-    d.qvel[:] = state[1 + m.nq :]
-    mujoco.mj_forward(m, d)
-    free = {b for b in range(m.nbody) if m.body_jntnum[b] and m.jnt_type[m.body_jntadr[b]] == 0}
-    pairs = set()
-    for c in d.contact[: d.ncon]:
-        b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
-        pairs |= {(b1, b2), (b2, b1)}
-    touched = {b for a, b in pairs if m.body_rootid[a] == arm_root and b in free}
-    return touched | {b for a, b in pairs if a in touched and b in free}
-
-
 def test_a_lead_gives_the_scene_back_before_the_arm_acts_and_chunks_hold_the_grasps(stack, env, tmp_path):
     """Without a lead, a cube resampled while the arm reaches for another gives way to the source's at the
     grasp's first step: the episode is cut there and no counterfactual item's chunk holds a grasp. With
@@ -301,7 +288,7 @@ def test_a_lead_gives_the_scene_back_before_the_arm_acts_and_chunks_hold_the_gra
     touching = {}  # demo -> per step, whether the arm touches any object
     acted = {}  # demo -> per step, the bodies acted on then or later in the step's gripper phase
     for e in stack:
-        now = [_acted_on(m, d, s, root) for s in np.asarray(e.states)]
+        now = [acted_on(m, d, s, root) for s in np.asarray(e.states)]
         closed = e.actions[:, -1] > 0
         cuts = [0, *(np.flatnonzero(closed[1:] != closed[:-1]) + 1).tolist(), len(closed)]
         later = []
