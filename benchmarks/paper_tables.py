@@ -209,7 +209,26 @@ TABLES["main_lowdim"] = {
 }
 # The re-grasping comparison with the low-dim policy: it reaches the first grasp often enough at this budget
 # for missed grasps, and what follows them, to be counted.
-TABLES["regrasp_lowdim"] = {**TABLES["regrasp"], "cameras": [], "profile": {"steps": 6000}}
+# The `_finger_lead` rows give a finger opening back one step before the source's arm touches anything
+# (the built-in Panda's hand opens fully within a control step) instead of the lead's 19: with the lead
+# alone no training step shows a closed hand told to open in the last 15 cm before the grasp, where a
+# forced miss leaves the hand (`benchmarks/regrasp_coverage.py`).
+FINGER_LEAD = 1
+TABLES["regrasp_lowdim"] = {
+    **TABLES["regrasp"],
+    "cameras": [],
+    "profile": {"steps": 6000},
+    "rows": {
+        **TABLES["regrasp"]["rows"],
+        **{
+            f"{row}_finger_lead": [
+                se3(),
+                {**CAUSAL[0], "gripper_openings": openings, "finger_lead": FINGER_LEAD},
+            ]
+            for row, openings in (("gripper_range", "range"), ("gripper_any_phase", "any_phase"))
+        },
+    },
+}
 # The scaling table with the low-dim policy, the same 6,000 steps at every dataset size.
 TABLES["scaling_lowdim"] = {**TABLES["scaling"], "cameras": [], "profile": {"steps": 6000}}
 TABLES["scaling_coffee_lowdim"] = {**TABLES["scaling_coffee"], "cameras": [], "profile": {"steps": 6000}}

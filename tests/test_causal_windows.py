@@ -370,3 +370,61 @@ def test_a_lead_gives_the_scene_back_before_the_arm_acts_and_chunks_hold_the_gra
     # Without a lead every cut pads the chunks before it; with one, chunks run on past the cuts.
     assert rates[0]["CausalResample"][1] > 2 * padded
     assert rates[lead]["CausalResample"][1] < 1.25 * padded
+
+
+def test_a_finger_lead_lets_a_closed_hand_near_the_grasp_and_the_source_still_grasps(stack, env, tmp_path):
+    """With lead = chunk - 1 but a finger lead of 1, a finger opening drawn from open to closed may stay
+    until one step before the source's arm touches an object (contacts from plain MuJoCo), so the data
+    show a narrowed hand told to open within the last `lead` steps before a grasp, which the lead alone
+    never does. Replayed in MuJoCo from such a step, the source's own actions bring the hand to the touch
+    with the source's finger opening and tool position: the actions a counterfactual item is taught
+    from a closed hand hold."""
+    lead, finger_lead = ACT - 1, 1
+    m, d = env.model, mujoco.MjData(env.model)
+    ctrl = env.controllers["robot0"]
+    root = m.body_rootid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, ctrl.spec.hand)]
+    fingers = 1 + ctrl.finger_qpos_idx
+    touching = {e.name: np.array([bool(acted_on(m, d, s, root)) for s in np.asarray(e.states)]) for e in stack}
+    made = CausalResample(num_per_episode=2, gripper_openings="range", lead=lead, finger_lead=finger_lead)
+    assert made.config()["finger_lead"] == finger_lead and made.config()["lead"] == lead
+    ds = AugmentedDemoDataset(
+        stack, [made], cameras=[], obs_horizon=OBS, action_horizon=ACT, cache_dir=tmp_path, progress=False
+    )
+    near, replayed = 0, 0
+    for ep in ds.episodes:
+        if ep.provenance.augmentation != "CausalResample":
+            continue
+        src = stack[ep.provenance.source_demo]
+        states, own = np.asarray(ep.states), np.asarray(src.states)
+        narrowed = np.abs(states[:, fingers] - own[:, fingers]).sum(1) > 1e-9
+        touch = touching[src.name]
+        for t in np.flatnonzero(narrowed):
+            assert not touch[t : t + finger_lead + 1].any(), (ep.name, t)  # given back a step ahead
+            upcoming = np.flatnonzero(touch[t + 1 : t + lead + 1])
+            if not len(upcoming):
+                continue
+            near += 1
+            if replayed >= 12:
+                continue
+            # The hand that reaches the touch from the counterfactual state under the source's actions,
+            # beside the one that reaches it from the source's own state.
+            end = t + 1 + int(upcoming[0])
+            reached = []
+            for start in (states[t], own[t]):
+                env.set_state(start)
+                for u in range(t, end):
+                    env.step(src.actions[u])
+                reached.append((ctrl.finger_positions().sum(), ctrl.eef_pose()[:3, 3].copy()))
+            (cf_gap, cf_tool), (src_gap, src_tool) = reached
+            assert abs(cf_gap - src_gap) < 1e-3, (ep.name, t, cf_gap, src_gap)
+            assert np.linalg.norm(cf_tool - src_tool) < 5e-3, (ep.name, t)
+            replayed += 1
+    assert near > 10 and replayed == 12
+    # Nothing changes where the finger lead is the lead's, or unset; a longer one is cut to the lead.
+    assert "finger_lead" not in CausalResample(lead=lead, finger_lead=lead).config()
+    assert "finger_lead" not in CausalResample(lead=lead).config()
+    assert CausalResample(lead=3, finger_lead=9).effective_finger_lead == 3
+    with pytest.raises(ValueError, match="finger_lead must be None or a non-negative integer"):
+        CausalResample(finger_lead=-2)
+    with pytest.raises(ValueError, match="finger_lead applies to mode='episode'"):
+        CausalResample(mode="online", finger_lead=1)

@@ -148,6 +148,7 @@ class CounterfactualSampler:
         gripper_openings: str = "same_phase",
         settle_cache: dict | None = None,
         lead: int = 0,
+        finger_lead: int | None = None,
     ) -> None:
         """`validator=None` accepts every draw unchecked; `coherent=False` draws every step's partitions
         afresh (both together: the CoDA baseline). `gripper`: in joint segments where an arm touches no
@@ -158,10 +159,20 @@ class CounterfactualSampler:
         opening taken from a donor gives way to the source's own state this many steps before the
         source's arm acts on it (it touches it, or a phase begins where it depends on the arm), so that
         an action chunk of up to `lead + 1` steps never runs from a resampled state into the source's
-        grasp or placement (see `episode`)."""
+        grasp or placement (see `episode`). `finger_lead`: a shorter lead for the finger openings alone
+        (None: `lead`; one longer than `lead` is cut to it): a hand opens in a step or two when told to,
+        so the source's actions stay valid from a closed hand until much nearer its grasp than from a
+        moved cube."""
         if isinstance(lead, bool) or not isinstance(lead, int) or lead < 0:
             raise ValueError(f"lead must be a non-negative integer (steps), got {lead!r}")
+        if finger_lead is not None and (
+            isinstance(finger_lead, bool) or not isinstance(finger_lead, int) or finger_lead < 0
+        ):
+            raise ValueError(
+                f"finger_lead must be None or a non-negative integer (steps), got {finger_lead!r}"
+            )
         self.lead = lead
+        self.finger_lead = finger_lead
         if gripper_openings not in GRIPPER_OPENINGS:
             raise ValueError(
                 f"gripper_openings must be one of {list(GRIPPER_OPENINGS)}, got {gripper_openings!r}"
@@ -301,6 +312,11 @@ class CounterfactualSampler:
             cf.covered = (rows, covered)
         return cf
 
+    @property
+    def effective_finger_lead(self) -> int:
+        """The lead the finger openings are given back with: `finger_lead`, at most `lead`."""
+        return self.lead if self.finger_lead is None else min(self.finger_lead, self.lead)
+
     def episode(self, source: str, rng: np.random.Generator) -> Counterfactual:
         """A whole counterfactual episode, segment by segment (a partition keeps its donor across segments
         when that donor validates, so it moves continuously wherever the method allows)."""
@@ -315,7 +331,7 @@ class CounterfactualSampler:
             objects, fingers = independence
             ahead = (
                 _all_ahead(objects, self.lead),
-                {arm: _all_ahead(free, self.lead) for arm, free in fingers.items()},
+                {arm: _all_ahead(free, self.effective_finger_lead) for arm, free in fingers.items()},
             )
         for seg in self.segments[source]:
             parts = self._resampleable(source, [seg.phases])

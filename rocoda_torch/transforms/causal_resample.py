@@ -65,6 +65,7 @@ class CausalResample:
         gripper: bool = True,
         gripper_openings: str = "same_phase",
         lead: int | None = None,
+        finger_lead: int | None = None,
     ) -> None:
         """`validate=False, coherent=False` is the paper's CoDA baseline (Pitis et al. 2020, as RoCoDA
         compares with it): every step's independent partitions are drawn afresh from a random donor at the
@@ -92,7 +93,16 @@ class CausalResample:
         past the cuts, where nothing shown from a donor matters to the arm). None, the default: that
         lead in an `AugmentedDemoDataset` (`for_action_horizon`, which sets it on this object: a later
         `generate` of its own keeps the last Dataset's), 0 before any Dataset. Online draws need none:
-        each is validated through its own chunk (`through`)."""
+        each is validated through its own chunk (`through`).
+
+        `finger_lead` (episode mode): the lead for finger openings alone, where it is shorter than the
+        lead (None: the lead). An object moved near the arm's path changes what the arm should do for the
+        rest of its approach, so it must be back well before the grasp; a closed hand told to open is open
+        a step later (the built-in Panda's fingers open fully within one control step), after which the
+        source's approach and grasp are valid as recorded. A lead of 19 keeps every narrowed hand out of
+        the last 19 steps before the grasp, which is where a missed grasp leaves the hand
+        (`benchmarks/regrasp_coverage.py`); a finger lead of a few steps lets the data show a closed hand
+        told to open there."""
         if mode not in ("episode", "online"):
             raise ValueError(f"mode must be 'episode' or 'online', got {mode!r}")
         if num_per_episode < 1:
@@ -134,7 +144,16 @@ class CausalResample:
                 "lead applies to mode='episode'; an online draw is validated through its item's action "
                 "chunk (`through`) instead"
             )
+        if finger_lead is not None and (
+            isinstance(finger_lead, bool) or not isinstance(finger_lead, int) or finger_lead < 0
+        ):
+            raise ValueError(
+                f"finger_lead must be None or a non-negative integer (steps), got {finger_lead!r}"
+            )
+        if finger_lead is not None and mode != "episode":
+            raise ValueError("finger_lead applies to mode='episode', as lead does")
         self.lead = lead
+        self.finger_lead = finger_lead
         self._horizon_lead = 0  # the lead `lead=None` stands for (`for_action_horizon`)
         self._bound: _Bound | None = None
         # Settle verdicts by (source, segment, partition, donor): kept on the transform (and pickled with
@@ -147,6 +166,12 @@ class CausalResample:
         if self.mode != "episode":
             return 0
         return self._horizon_lead if self.lead is None else self.lead
+
+    @property
+    def effective_finger_lead(self) -> int:
+        """The lead the finger openings are given back with: `finger_lead`, at most the lead."""
+        lead = self.effective_lead
+        return lead if self.finger_lead is None else min(self.finger_lead, lead)
 
     def for_action_horizon(self, action_horizon: int) -> CausalResample:
         """Called by the Dataset before it draws: with `lead=None`, episodes are drawn with a lead of
@@ -186,6 +211,11 @@ class CausalResample:
             **({} if self.donors_per_source is None else {"donors_per_source": self.donors_per_source}),
             **({} if self.gripper_openings == "same_phase" else {"gripper_openings": self.gripper_openings}),
             **({"lead": self.effective_lead} if self.effective_lead else {}),
+            **(
+                {"finger_lead": self.effective_finger_lead}
+                if self.effective_finger_lead != self.effective_lead
+                else {}
+            ),
             # Inferred graphs are each demo's own (since 2026-12-18; before, their union over the demos).
             **({"graphs": "per_demo"} if self._per_demo_graphs else {}),
         }
@@ -437,6 +467,7 @@ class _Bound:
             gripper_openings=t.gripper_openings,
             settle_cache=t._settles,
             lead=t.effective_lead,
+            finger_lead=t.finger_lead,
         )
 
     def precompute_settles(self, limit: int = SETTLE_PRECOMPUTE_LIMIT) -> int:
