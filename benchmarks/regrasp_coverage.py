@@ -7,14 +7,16 @@ policy's hand is when a forced miss leaves it closed on air.
 
 Each checkpoint's data are rebuilt from its config (the cache serves what was made before) once for every
 `--leads` value, with each episode-mode CausalResample's lead set to it, so that the same row's
-counterfactuals with and without a lead stand side by side. A counterfactual step counts where the source's
-gripper command is open (the actions are the source's) and the fingers' summed opening is at least 5 mm
-narrower than the source's at that step (a finger opening taken from another demo or drawn). For every such
-step the distance from the tool (the end-effector site) to the task's first grasp target is read from the
-MuJoCo state, and the table gives, in bands of that distance, the share of the open-command steps that
-show a narrowed hand. The rollouts are `rocoda eval --variant missed_grasp`'s: at the control step the
-target slides away, the tool's distance to it, and whether the policy commands the gripper open again
-after. Nothing in the run folders is written; the data's cache may gain the rebuilt counterfactuals.
+counterfactuals with and without a lead stand side by side (a checkpoint's own `finger_lead`, where its
+config sets one, is kept, at most the lead, and named in the data column). A counterfactual step counts
+where the source's gripper command is open (the actions are the source's) and the fingers' summed opening
+is at least 5 mm narrower than the source's at that step (a finger opening taken from another demo or
+drawn). For every such step the distance from the tool (the end-effector site) to the task's first grasp
+target is read from the MuJoCo state, and the table gives, in bands of that distance, the share of the
+open-command steps that show a narrowed hand. The rollouts are `rocoda eval --variant missed_grasp`'s: at
+the control step the target slides away, the tool's distance to it, and whether the policy commands the
+gripper open again after. Nothing in the run folders is written; the data's cache may gain the rebuilt
+counterfactuals.
 """
 
 from __future__ import annotations
@@ -41,6 +43,10 @@ from rocoda_torch.sim.tasks import make_task
 NARROWER = 0.005  # m, summed over the fingers: an opening that is not the source's own
 BANDS = (0.05, 0.10, 0.15, 0.25)  # m, tool to target; the last band is everything beyond
 JUMP = 0.04  # m in one control step: the missed_grasp perturbation moved the target
+# m, summed over the fingers (0 closed, 0.08 fully open; a stack_three cube is 0.042 wide): after the miss
+# a hand is open again once it is wide enough to pass around the cube, and closed again below CLOSED_WIDTH.
+OPEN_WIDTH = 0.05
+CLOSED_WIDTH = 0.03
 
 
 def with_lead(cfg, lead: int):
@@ -53,6 +59,20 @@ def with_lead(cfg, lead: int):
     return dataclasses.replace(cfg, pipeline=pipeline)
 
 
+def finger_lead_of(cfg, lead: int) -> int | None:
+    """The finger lead the episode-mode CausalResample of `cfg` draws with at `lead`, None where it is
+    the lead itself."""
+    for e in cfg.pipeline:
+        if e.get("name") == "CausalResample" and e.get("finger_lead") is not None:
+            finger = min(int(e["finger_lead"]), lead)
+            return None if finger == lead else finger
+    return None
+
+
+def data_label(lead: int, finger: int | None) -> str:
+    return f"lead {lead}" + ("" if finger is None else f", finger lead {finger}")
+
+
 def band_of(distance: float) -> int:
     return int(np.searchsorted(BANDS, distance))
 
@@ -62,7 +82,8 @@ def data_coverage(path: str, lead: int, limit: int | None) -> dict:
     narrowed steps' distances (m), over the first `limit` counterfactual episodes (all when None)."""
     ckpt = load_checkpoint(path)
     info = ckpt["data"]
-    ds = build_dataset(with_lead(trained_config(ckpt, where=path), lead), progress=False)
+    cfg = with_lead(trained_config(ckpt, where=path), lead)
+    ds = build_dataset(cfg, progress=False)
     env = TaskEnv(make_task(info["task"], **info["task_config"]), action_kind=info["action_kind"])
     arm, _, target = grasp_target(env.task)
     col = gripper_column(env, arm)
@@ -91,24 +112,57 @@ def data_coverage(path: str, lead: int, limit: int | None) -> dict:
                 counts[b, 1] += 1
                 narrowed.append(d)
     env.scene.close()
-    return {"counts": counts.tolist(), "narrowed": narrowed, "episodes": seen, "task": info["task"]}
+    return {
+        "counts": counts.tolist(),
+        "narrowed": narrowed,
+        "episodes": seen,
+        "task": info["task"],
+        "finger_lead": finger_lead_of(cfg, lead),
+    }
 
 
 class MissWatch:
-    """The tool's distance to the target at the step the target slid (one value a rollout, or none)."""
+    """Per rollout: the tool's distance to the target at the step the target slid (one value a rollout, or
+    none), and what the hand does after: whether the fingers open again, how near the tool then comes to
+    the target, and where it is when the fingers close again (read from the finger joints, not from the
+    commands: a hand that opens is one the policy told to)."""
 
     def __init__(self, arm: str, target: str) -> None:
         self.arm, self.target = arm, target
         self.last: dict[int, np.ndarray] = {}
         self.at_miss: dict[int, float] = {}
+        self.slid_from: dict[int, np.ndarray] = {}  # where the target was before it slid
+        self.shut: set[int] = set()  # rollouts whose fingers closed on air after the miss
+        self.opened: dict[int, bool] = {}
+        self.widest: dict[int, float] = {}  # the widest opening after the hand closed on air
+        self.nearest: dict[int, float] = {}  # closest tool-to-target distance once the hand is open
+        self.closed_again: dict[int, tuple[float, float]] = {}  # (to the target, to where it was)
 
     def __call__(self, rollout: int, t: int, env) -> None:
         p = env.scene.object_pose_matrix(self.target)[:3, 3].copy()
+        tool = env.scene.eef_pose_matrix(self.arm)[:3, 3]
         before = self.last.get(rollout)
-        if rollout not in self.at_miss and before is not None and np.linalg.norm(p - before) > JUMP:
-            tool = env.scene.eef_pose_matrix(self.arm)[:3, 3]
-            self.at_miss[rollout] = float(np.linalg.norm(tool - p))
         self.last[rollout] = p
+        if rollout not in self.at_miss:
+            if before is not None and np.linalg.norm(p - before) > JUMP:
+                self.at_miss[rollout] = float(np.linalg.norm(tool - p))
+                self.slid_from[rollout] = before
+            return
+        if rollout in self.closed_again:
+            return
+        width = float(env.controllers[self.arm].finger_positions().sum())
+        if rollout not in self.shut:  # the fingers first close on air
+            if width < CLOSED_WIDTH:
+                self.shut.add(rollout)
+            return
+        self.widest[rollout] = max(width, self.widest.get(rollout, 0.0))
+        if not self.opened.get(rollout):
+            self.opened[rollout] = width > OPEN_WIDTH
+            return
+        d = float(np.linalg.norm(tool - p))
+        self.nearest[rollout] = min(d, self.nearest.get(rollout, np.inf))
+        if width < CLOSED_WIDTH:
+            self.closed_again[rollout] = (d, float(np.linalg.norm(tool - self.slid_from[rollout])))
 
 
 def rollout_misses(path: str, rollouts: int, seed: int) -> dict:
@@ -124,8 +178,13 @@ def rollout_misses(path: str, rollouts: int, seed: int) -> dict:
         record_frames=False,
         on_step=watch,
     )
+    n = len(out.perturbed)
     return {
-        "distances": [watch.at_miss.get(i) for i in range(len(out.perturbed))],
+        "distances": [watch.at_miss.get(i) for i in range(n)],
+        "opened": [bool(watch.opened.get(i)) for i in range(n)],
+        "widest": [watch.widest.get(i) for i in range(n)],
+        "nearest": [watch.nearest.get(i) for i in range(n)],
+        "closed_again": [watch.closed_again.get(i) for i in range(n)],
         "perturbed": list(out.perturbed),
         "reopened": list(out.reopened_after_miss),
     }
@@ -176,10 +235,11 @@ def main() -> None:
         cells = [share(n, s) for s, n in c["counts"]]
         near = np.asarray(c["narrowed"]) * 100
         spread = f"{np.percentile(near, 10):.1f} / {np.median(near):.1f}" if len(near) else "-"
-        rows.append([name, f"lead {lead}", c["episodes"], *cells, spread])
+        rows.append([name, data_label(lead, c["finger_lead"]), c["episodes"], *cells, spread])
         key = name.split("-")[0].replace("/", "_")
         s, n = np.asarray(c["counts"])[: BANDS.index(0.10) + 1].sum(axis=0)  # 0-5 and 5-10 cm
-        results[f"narrowed_share_within_10cm_{key}_lead{lead}"] = n / s if s else float("nan")
+        finger = "" if c["finger_lead"] is None else f"_finger{c['finger_lead']}"
+        results[f"narrowed_share_within_10cm_{key}_lead{lead}{finger}"] = n / s if s else float("nan")
     for path, m in zip(args.checkpoints, misses, strict=True):
         d = [x for x, p in zip(m["distances"], m["perturbed"], strict=True) if p and x is not None]
         hit = [i for i, p in enumerate(m["perturbed"]) if p]
@@ -193,9 +253,41 @@ def main() -> None:
         key = run_label(path).split("-")[0].replace("/", "_")
         results[f"reopened_after_miss_{key}"] = reopened / len(hit) if hit else float("nan")
         results[f"median_distance_at_miss_cm_{key}"] = float(np.median(d) * 100) if d else float("nan")
+    after_rows = []
+    for path, m in zip(args.checkpoints, misses, strict=True):
+        hit = [i for i, p in enumerate(m["perturbed"]) if p]
+        opened = [i for i in hit if m["opened"][i]]
+        widest = np.array([m["widest"][i] or 0.0 for i in hit]) * 1000
+        nearest = np.array([m["nearest"][i] for i in opened if m["nearest"][i] is not None]) * 100
+        again = [m["closed_again"][i] for i in opened if m["closed_again"][i] is not None]
+        to_cube = np.array([a for a, _ in again]) * 100
+        to_old = np.array([b for _, b in again]) * 100
+        med = lambda x: f"{np.median(x):.1f}" if len(x) else "-"
+        after_rows.append(
+            [
+                run_label(path),
+                f"{np.median(widest):.0f} / {widest.max():.0f}" if len(widest) else "-",
+                f"{len(opened)}/{len(hit)}",
+                f"{np.percentile(nearest, 10):.1f} / {med(nearest)}" if len(nearest) else "-",
+                f"{len(again)}/{len(opened)}",
+                f"{med(to_cube)} / {med(to_old)}",
+            ]
+        )
+        key = run_label(path).split("-")[0].replace("/", "_")
+        results[f"median_widest_after_miss_mm_{key}"] = (
+            float(np.median(widest)) if len(widest) else float("nan")
+        )
+        results[f"fingers_open_after_miss_{key}"] = len(opened) / len(hit) if hit else float("nan")
+        results[f"median_nearest_after_opening_cm_{key}"] = (
+            float(np.median(nearest)) if len(nearest) else float("nan")
+        )
+        results[f"closed_again_{key}"] = len(again) / len(opened) if opened else float("nan")
     task = covered[0]["task"] if covered else "-"
     if not args.quick:  # a quick run must not replace the picture the docs show
-        labels = [f"{run_label(p).split('-')[0]}, lead {lead}" for p, lead, _ in jobs]
+        labels = [
+            f"{run_label(p).split('-')[0]}, {data_label(lead, c['finger_lead'])}"
+            for (p, lead, _), c in zip(jobs, covered, strict=True)
+        ]
         groups = [
             (
                 f"tool {band} from the target",
@@ -232,6 +324,24 @@ def main() -> None:
         + "".join(f"- `{shown(p)}`\n" for p in args.checkpoints)
         + "\n"
         + table(header, rows)
+        + "\n\nAfter the miss, from the finger joints (the hand closes on air first; an open command "
+        "above counts at any step, a hand told to half-open with it): the widest the fingers open (summed, "
+        f"fully open 80 mm), in how many rollouts they open wide enough to pass around the cube (over "
+        f"{OPEN_WIDTH * 1000:.0f} mm; the cube is 42 mm), how near the "
+        "tool then comes to the target (cm), and in how many the fingers close again (under "
+        f"{CLOSED_WIDTH * 1000:.0f} mm), with the tool's distance then to the target and to where the "
+        "target was before it slid (cm, medians):\n\n"
+        + table(
+            [
+                "run",
+                "widest opening after, mm: median / most",
+                "open wider than the cube again",
+                "nearest to the target once open: 10th pct / median",
+                "close again",
+                "at the close: to the target / to where it was",
+            ],
+            after_rows,
+        )
     )
     report(
         "regrasp_coverage",

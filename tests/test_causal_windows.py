@@ -384,7 +384,9 @@ def test_a_finger_lead_lets_a_closed_hand_near_the_grasp_and_the_source_still_gr
     ctrl = env.controllers["robot0"]
     root = m.body_rootid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, ctrl.spec.hand)]
     fingers = 1 + ctrl.finger_qpos_idx
-    touching = {e.name: np.array([bool(acted_on(m, d, s, root)) for s in np.asarray(e.states)]) for e in stack}
+    touching = {
+        e.name: np.array([bool(acted_on(m, d, s, root)) for s in np.asarray(e.states)]) for e in stack
+    }
     made = CausalResample(num_per_episode=2, gripper_openings="range", lead=lead, finger_lead=finger_lead)
     assert made.config()["finger_lead"] == finger_lead and made.config()["lead"] == lead
     ds = AugmentedDemoDataset(
