@@ -575,6 +575,7 @@ def run_one(table_name, row, seed, profile, args, store: Path) -> dict:
                     "mean_steps",
                     "perturbed_rate",
                     "reopened_rate_when_perturbed",
+                    "opened_rate_when_perturbed",
                     "regrasp_rate_when_perturbed",
                 )
                 if k in e

@@ -68,12 +68,14 @@ GREEN = slice(7, 10)  # cube_green's position in stack_three's "object" observat
 
 class ScriptedGrasp(ACTPolicy):
     """A reactive grasp of the green cube from the observations: over it, down, close, lift. With
-    `retry`, fingers that shut on nothing open again and the approach starts over (a re-grasp)."""
+    `retry`, fingers that shut on nothing open again (gripper command `reopen`) and the approach starts
+    over (a re-grasp)."""
 
-    def __init__(self, retry: bool):
+    def __init__(self, retry: bool, reopen: float = -1.0):
         dims = {"robot0_eef_pos": 3, "object": 21, "robot0_gripper_qpos": 2}
         super().__init__(obs_keys=list(dims), obs_dims=dims, action_dim=7, chunk=1)
-        self.retry = retry
+        self.retry, self.reopen = retry, reopen
+        self.retried: list[bool] = []
         self.phase: list[str] = []
         self.count: list[int] = []
 
@@ -83,6 +85,7 @@ class ScriptedGrasp(ACTPolicy):
         opening = obs["obs"]["robot0_gripper_qpos"][:, -1].double().abs().sum(-1)
         if len(self.phase) != len(eef):
             self.phase, self.count = ["approach"] * len(eef), [0] * len(eef)
+            self.retried = [False] * len(eef)
         actions = torch.zeros(len(eef), 1, 7)
         for b in range(len(eef)):
             above = cube[b] + torch.tensor([0.0, 0.0, 0.06], dtype=torch.float64)
@@ -100,10 +103,11 @@ class ScriptedGrasp(ACTPolicy):
                 if self.count[b] >= 15:
                     shut = bool(opening[b] < 0.01)
                     self.phase[b] = "approach" if shut and self.retry else "lift"
+                    self.retried[b] |= shut and self.retry
             else:
                 goal, close = eef[b] + torch.tensor([0.0, 0.0, 0.05], dtype=torch.float64), True
             actions[b, 0, :3] = (0.6 * (goal - eef[b]) / 0.05).clamp(-1, 1).float()
-            actions[b, 0, 6] = 1.0 if close else -1.0
+            actions[b, 0, 6] = 1.0 if close else (self.reopen if self.retried[b] else -1.0)
         return actions
 
 
@@ -125,11 +129,44 @@ def test_missed_grasp_rollouts_count_the_re_grasps_of_a_policy_that_retries():
     assert retried.regrasp == [True, True] and s["regrasp_rate_when_perturbed"] == 1.0
     assert retried.reopened_after_miss == retried.grasped_after_miss == [True, True]
     assert s["reopened_rate_when_perturbed"] == 1.0
+    assert retried.opened_after_miss == [True, True] and s["opened_rate_when_perturbed"] == 1.0
     stuck, s = rollouts(ScriptedGrasp(retry=False), "missed_grasp")
     assert stuck.perturbed == [True, True]
     assert stuck.signals["grasp_green"] == [False, False] and stuck.regrasp == [False, False]
     assert s["reopened_rate_when_perturbed"] == 0.0  # it never opens again
     assert stuck.grasped_after_miss == [False, False] and s["regrasp_rate_when_perturbed"] == 0.0
+    assert s["opened_rate_when_perturbed"] == 0.0
+
+
+def test_a_gripper_told_to_open_part_way_after_a_miss_does_not_count_as_open_around_the_cube():
+    # Command +0.5 puts the Panda's joints at a quarter of their travel: summed 20 mm, a 32 mm gap, the
+    # fingers wider than when they shut on air but narrower than the 42 mm cube. Read from the joints here.
+    # The horizon ends before the half-open hand comes down on the cube again (it would press the fingers).
+    widths: dict[int, list[float]] = {}
+
+    def fingers(i, t, env):
+        widths.setdefault(i, []).append(float(env.controllers["robot0"].finger_positions().sum()))
+
+    kw = {"task": "stack_three", "task_config": {}, "action_kind": "delta_eef", "image_size": (64, 64)}
+    half = ScriptedGrasp(retry=True, reopen=0.5)
+    out = run_rollouts(
+        half,
+        **kw,
+        num_rollouts=2,
+        batch=2,
+        horizon=60,
+        variant="missed_grasp",
+        record_frames=False,
+        on_step=fingers,
+    )
+    s = out.summary()
+    assert out.perturbed == [True, True] and half.retried == [True, True]
+    for w in widths.values():
+        shut = int(np.argmax(np.asarray(w) < 0.005))  # closed on air after the miss
+        # Opened again part of the way, and short of the cube: a summed 30 mm is a 42 mm gap.
+        assert 0.018 < max(w[shut:]) < 0.03 and w[-1] > 0.015
+    assert s["reopened_rate_when_perturbed"] == 0.0 and s["opened_rate_when_perturbed"] == 0.0
+    assert out.grasped_after_miss == [False, False]
 
 
 def test_missed_grasp_keeps_the_training_scenes_and_exists_wherever_an_object_is_grasped():

@@ -4,7 +4,10 @@ Success is scored as robomimic scores it: an episode succeeds if the task's succ
 step within the horizon (the episode ends there). Beside it every subtask signal is reported (reached at
 any step), and whether the gripper re-grasped (closed without the first grasp signal, reopened, and later
 grasped): the paper's emergent behaviour. The `missed_grasp` variant makes each rollout's first grasp
-attempt miss (`perturb.MissedGrasp`), so that re-grasping is asked for in every rollout.
+attempt miss (`perturb.MissedGrasp`), so that re-grasping is asked for in every rollout; after the miss it
+reports both whether the gripper was commanded open again and whether the fingers, measured from the
+geometry (`sim.aperture`), shut narrower than the target and then opened wider than it: a command only just
+past open moves a gripper only part of the way.
 
 Initial scenes come from `(seed, rollout index)` on their own random stream, disjoint from the streams the
 expert demos and the augmentations draw from, so rollouts never start from a training scene. Several
@@ -22,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..sim.aperture import FingerGap, extent_along
 from ..sim.mjcf import TEXTURES
 from ..sim.task_env import TaskEnv
 from ..sim.tasks import make_task
@@ -75,10 +79,12 @@ class RolloutResults:
     steps: list[int] = field(default_factory=list)
     signals: dict[str, list[bool]] = field(default_factory=dict)
     regrasp: list[bool] = field(default_factory=list)
-    # missed_grasp: the first grasp was made to miss; after that, the gripper commanded open again; after
-    # that, the object grasped (the grasp signal on).
+    # missed_grasp: the first grasp was made to miss; after that, the gripper commanded open again; the
+    # fingers shut narrower than the target, then opened wider than it across the line they close along;
+    # after the reopening command, the object grasped (the grasp signal on).
     perturbed: list[bool] = field(default_factory=list)
     reopened_after_miss: list[bool] = field(default_factory=list)
+    opened_after_miss: list[bool] = field(default_factory=list)
     grasped_after_miss: list[bool] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # the first rollout's frames, first camera
     env_steps: int = 0
@@ -102,7 +108,11 @@ class RolloutResults:
         if self.perturbed:
             out["perturbed_rate"] = float(np.mean(self.perturbed))
             hit = [i for i, p in enumerate(self.perturbed) if p]
-            for key, values in (("reopened", self.reopened_after_miss), ("regrasp", self.grasped_after_miss)):
+            for key, values in (
+                ("reopened", self.reopened_after_miss),
+                ("opened", self.opened_after_miss),
+                ("regrasp", self.grasped_after_miss),
+            ):
                 rate = float(np.mean([values[i] for i in hit])) if hit else math.nan
                 out[f"{key}_rate_when_perturbed"] = rate
         return out
@@ -261,6 +271,8 @@ def _run_batch(
         ]
         holding = np.zeros(n, bool)
         reopened, regrasped = np.zeros(n, bool), np.zeros(n, bool)
+        gaps = [FingerGap(env.scene, arm) for env in envs]
+        shut, opened = np.zeros(n, bool), np.zeros(n, bool)
     history: deque[dict] = deque(maxlen=policy.obs_horizon)
     ensembler = TemporalEnsembler(policy.chunk, ensemble_k) if temporal_ensemble else None
     plan: torch.Tensor | None = None
@@ -297,6 +309,11 @@ def _run_batch(
                 if misses[j].moved:  # counted from the forced miss on, not before it
                     reopened[j] |= actions[j][miss_col] <= 0
                     regrasped[j] |= reopened[j] and holding[j]
+                    if not opened[j]:
+                        gap = gaps[j]
+                        wider = gap.width() > extent_along(env.scene, target, gap.axis())
+                        opened[j] = shut[j] and wider
+                        shut[j] |= not wider
             if env.success():
                 success[j] = done[j] = True
                 steps[j] = t + 1
@@ -310,6 +327,7 @@ def _run_batch(
     out.perturbed += [m.moved for m in misses]
     if misses:
         out.reopened_after_miss += reopened.tolist()
+        out.opened_after_miss += opened.tolist()
         out.grasped_after_miss += regrasped.tolist()
 
 
