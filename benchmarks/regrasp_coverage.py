@@ -37,16 +37,13 @@ from _runs import checkpoint_arguments, gripper_column, per_checkpoint, run_labe
 from rocoda_torch.eval.evaluate import checkpoint_rollouts
 from rocoda_torch.eval.rollout import grasp_target
 from rocoda_torch.eval.train import build_dataset, load_checkpoint, trained_config
+from rocoda_torch.sim.aperture import FingerGap, extent_along
 from rocoda_torch.sim.task_env import TaskEnv
 from rocoda_torch.sim.tasks import make_task
 
 NARROWER = 0.005  # m, summed over the fingers: an opening that is not the source's own
 BANDS = (0.05, 0.10, 0.15, 0.25)  # m, tool to target; the last band is everything beyond
 JUMP = 0.04  # m in one control step: the missed_grasp perturbation moved the target
-# m, summed over the fingers (0 closed, 0.08 fully open; a stack_three cube is 0.042 wide): after the miss
-# a hand is open again once it is wide enough to pass around the cube, and closed again below CLOSED_WIDTH.
-OPEN_WIDTH = 0.05
-CLOSED_WIDTH = 0.03
 
 
 def with_lead(cfg, lead: int):
@@ -125,16 +122,20 @@ class MissWatch:
     """Per rollout: the tool's distance to the target at the step the target slid (one value a rollout, or
     none), and what the hand does after: whether the fingers open again, how near the tool then comes to
     the target, and where it is when the fingers close again (read from the finger joints, not from the
-    commands: a hand that opens is one the policy told to)."""
+    commands: a hand that opens is one the policy told to). Open and closed are against the target: the
+    gap between the fingers (`sim.aperture`, from the geometry) wider or narrower than the target is across
+    the line they close along."""
 
     def __init__(self, arm: str, target: str) -> None:
         self.arm, self.target = arm, target
         self.last: dict[int, np.ndarray] = {}
         self.at_miss: dict[int, float] = {}
         self.slid_from: dict[int, np.ndarray] = {}  # where the target was before it slid
+        self.gaps: dict[int, FingerGap] = {}
         self.shut: set[int] = set()  # rollouts whose fingers closed on air after the miss
         self.opened: dict[int, bool] = {}
-        self.widest: dict[int, float] = {}  # the widest opening after the hand closed on air
+        self.widest: dict[int, float] = {}  # the widest gap after the hand closed on air
+        self.clearance: dict[int, float] = {}  # that gap less the target's width then
         self.nearest: dict[int, float] = {}  # closest tool-to-target distance once the hand is open
         self.closed_again: dict[int, tuple[float, float]] = {}  # (to the target, to where it was)
 
@@ -150,18 +151,23 @@ class MissWatch:
             return
         if rollout in self.closed_again:
             return
-        width = float(env.controllers[self.arm].finger_positions().sum())
+        gap = self.gaps.get(rollout)
+        if gap is None or gap.scene is not env.scene:
+            gap = self.gaps[rollout] = FingerGap(env.scene, self.arm)
+        width = gap.width()
+        across = extent_along(env.scene, self.target, gap.axis())
         if rollout not in self.shut:  # the fingers first close on air
-            if width < CLOSED_WIDTH:
+            if width < across:
                 self.shut.add(rollout)
             return
-        self.widest[rollout] = max(width, self.widest.get(rollout, 0.0))
+        if width > self.widest.get(rollout, -np.inf):
+            self.widest[rollout], self.clearance[rollout] = width, width - across
         if not self.opened.get(rollout):
-            self.opened[rollout] = width > OPEN_WIDTH
+            self.opened[rollout] = width > across
             return
         d = float(np.linalg.norm(tool - p))
         self.nearest[rollout] = min(d, self.nearest.get(rollout, np.inf))
-        if width < CLOSED_WIDTH:
+        if width < across:
             self.closed_again[rollout] = (d, float(np.linalg.norm(tool - self.slid_from[rollout])))
 
 
@@ -183,6 +189,7 @@ def rollout_misses(path: str, rollouts: int, seed: int) -> dict:
         "distances": [watch.at_miss.get(i) for i in range(n)],
         "opened": [bool(watch.opened.get(i)) for i in range(n)],
         "widest": [watch.widest.get(i) for i in range(n)],
+        "clearance": [watch.clearance.get(i) for i in range(n)],
         "nearest": [watch.nearest.get(i) for i in range(n)],
         "closed_again": [watch.closed_again.get(i) for i in range(n)],
         "perturbed": list(out.perturbed),
@@ -257,7 +264,8 @@ def main() -> None:
     for path, m in zip(args.checkpoints, misses, strict=True):
         hit = [i for i, p in enumerate(m["perturbed"]) if p]
         opened = [i for i in hit if m["opened"][i]]
-        widest = np.array([m["widest"][i] or 0.0 for i in hit]) * 1000
+        widest = np.array([m["widest"][i] for i in hit if m["widest"][i] is not None]) * 1000
+        spare = np.array([m["clearance"][i] for i in hit if m["clearance"][i] is not None]) * 1000
         nearest = np.array([m["nearest"][i] for i in opened if m["nearest"][i] is not None]) * 100
         again = [m["closed_again"][i] for i in opened if m["closed_again"][i] is not None]
         to_cube = np.array([a for a, _ in again]) * 100
@@ -267,6 +275,7 @@ def main() -> None:
             [
                 run_label(path),
                 f"{np.median(widest):.0f} / {widest.max():.0f}" if len(widest) else "-",
+                f"{np.median(spare):+.0f}" if len(spare) else "-",
                 f"{len(opened)}/{len(hit)}",
                 f"{np.percentile(nearest, 10):.1f} / {med(nearest)}" if len(nearest) else "-",
                 f"{len(again)}/{len(opened)}",
@@ -276,6 +285,9 @@ def main() -> None:
         key = run_label(path).split("-")[0].replace("/", "_")
         results[f"median_widest_after_miss_mm_{key}"] = (
             float(np.median(widest)) if len(widest) else float("nan")
+        )
+        results[f"median_clearance_after_miss_mm_{key}"] = (
+            float(np.median(spare)) if len(spare) else float("nan")
         )
         results[f"fingers_open_after_miss_{key}"] = len(opened) / len(hit) if hit else float("nan")
         results[f"median_nearest_after_opening_cm_{key}"] = (
@@ -324,18 +336,20 @@ def main() -> None:
         + "".join(f"- `{shown(p)}`\n" for p in args.checkpoints)
         + "\n"
         + table(header, rows)
-        + "\n\nAfter the miss, from the finger joints (the hand closes on air first; an open command "
-        "above counts at any step, a hand told to half-open with it): the widest the fingers open (summed, "
-        f"fully open 80 mm), in how many rollouts they open wide enough to pass around the cube (over "
-        f"{OPEN_WIDTH * 1000:.0f} mm; the cube is 42 mm), how near the "
-        "tool then comes to the target (cm), and in how many the fingers close again (under "
-        f"{CLOSED_WIDTH * 1000:.0f} mm), with the tool's distance then to the target and to where the "
-        "target was before it slid (cm, medians):\n\n"
+        + "\n\nAfter the miss, from the geometry (`rocoda_torch.sim.aperture`: the gap between the finger "
+        "pads, against the target's width along the line between them; the hand first closes on air, "
+        "narrower than the target; an open command above counts at any step, a hand told to half-open "
+        "with it): the widest gap after that (mm; fully open 92 mm, and the built-in Panda's pads stand "
+        "12 mm apart at joint zero), that gap less the target's width then (mm, median), in how many "
+        "rollouts the fingers open wider than the target again, how near the tool then comes to it (cm), "
+        "and in how many the fingers close again (narrower than the target), with the tool's distance then "
+        "to the target and to where the target was before it slid (cm, medians):\n\n"
         + table(
             [
                 "run",
-                "widest opening after, mm: median / most",
-                "open wider than the cube again",
+                "widest gap after, mm: median / most",
+                "spare, mm",
+                "open wider than the target again",
                 "nearest to the target once open: 10th pct / median",
                 "close again",
                 "at the close: to the target / to where it was",
