@@ -704,7 +704,12 @@ def _table_section(name: str, spec: dict, recs: list[dict], suffix: str) -> tupl
         "subtasks reached % (in distribution)",
         "re-grasp %",
         *(
-            ["first grasp made to miss %", "reopened % after it", "re-grasp % after it"]
+            [
+                "first grasp made to miss %",
+                "reopened % after it",
+                "fingers open % after it",
+                "re-grasp % after it",
+            ]
             if "missed_grasp" in variants
             else []
         ),
@@ -727,6 +732,12 @@ def _table_section(name: str, spec: dict, recs: list[dict], suffix: str) -> tupl
             missed = [r["eval"]["missed_grasp"] for r in rr if "missed_grasp" in r["eval"]]
             cells.append(mean_std([m["perturbed_rate"] for m in missed]))
             cells.append(mean_std([m["reopened_rate_when_perturbed"] for m in missed]))
+            # Records since 2026-12-24 only: the fingers wider than the target again (sim.aperture).
+            cells.append(
+                mean_std(
+                    [m["opened_rate_when_perturbed"] for m in missed if "opened_rate_when_perturbed" in m]
+                )
+            )
             cells.append(mean_std([m["regrasp_rate_when_perturbed"] for m in missed]))
         cells.append(f"{np.mean([r['minutes']['train'] for r in rr]):.1f}")
         cells.append(f"{np.mean([r['minutes']['eval'] for r in rr]):.1f}")
