@@ -126,6 +126,29 @@ def test_a_run_folder_written_before_a_config_key_existed_resumes(tmp_path, trai
     assert summary["steps"] == 40
 
 
+def test_data_seed_holds_the_datasets_draws_while_the_training_seed_changes(tmp_path, trained):
+    """`data_seed` seeds what the Dataset draws (here ProprioNoise's noise); `seed` alone seeds both."""
+    noise = [{"name": "ProprioNoise", "std": 0.05}]
+    root = trained[0].parent
+    draws = {}
+    for name, overrides in {
+        "seed0": {"seed": 0},
+        "seed1_data0": {"seed": 1, "data_seed": 0},
+        "seed1": {"seed": 1},
+    }.items():
+        ds = build_dataset(small_config(root, pipeline=noise, **overrides), progress=False)
+        draws[name] = np.asarray(ds[7]["obs"]["robot0_eef_pos"])
+    clean = np.asarray(build_dataset(small_config(root), progress=False)[7]["obs"]["robot0_eef_pos"])
+    assert not np.allclose(draws["seed0"], clean)  # the noise is there
+    np.testing.assert_array_equal(draws["seed1_data0"], draws["seed0"])
+    assert not np.allclose(draws["seed1"], draws["seed0"])
+    # A data_seed equal to the seed is the default: the same config (and run folder) as none given.
+    assert small_config(root, seed=2, data_seed=2).to_dict() == small_config(root, seed=2).to_dict()
+    assert small_config(root, seed=1, data_seed=0).to_dict()["data_seed"] == 0
+    with pytest.raises(ConfigError, match="test: 'data_seed' must be an integer, got 'zero'"):
+        small_config(root, data_seed="zero")
+
+
 def test_a_run_writes_the_lead_its_counterfactuals_are_drawn_with(tmp_path):
     """An episode-mode CausalResample given no lead is drawn with the chunk's less one (as a Dataset
     draws it), and the run folder and checkpoint write it out; a config stored before leads existed,

@@ -11,6 +11,9 @@ the policy and its sizes, the training schedule and the seed.
 }
 ```
 
+`seed` seeds the initial weights, the batch order, dropout and the CVAE's noise, and (unless `data_seed`
+is given) what the Dataset draws: SE3Retarget's demos, counterfactuals, per-item augmentation.
+
 `source` is a built-in task's expert demos (`task`, `num_demos`, `seed`, optional `task_config`) or a file
 (`{"file": "demos.hdf5"}`, relative to the config's folder). Each pipeline entry is a transform of
 `rocoda_torch.transforms` by class name with its keyword arguments; `ColorJitter` takes `"for_task": true`
@@ -66,6 +69,9 @@ class TrainConfig:
     # step (the same frames; not with an online CausalResample, whose frames are new for every item).
     frame_cache: bool = False
     seed: int = 0
+    # The seed of what the Dataset draws (SE3Retarget's demos, counterfactuals, per-item augmentation);
+    # None: `seed`. Fixing it trains several seeds (initial weights, batch order, dropout) on the same data.
+    data_seed: int | None = None
     checkpoint_every: int = 1000
     device: str = "cpu"
     cache_dir: str | None = None
@@ -74,6 +80,8 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
         out.pop("where")
+        if out["data_seed"] in (None, self.seed):  # the default: configs written before the key stay equal
+            out.pop("data_seed")
         return out
 
     @classmethod
@@ -114,6 +122,12 @@ class TrainConfig:
                 f"{w}: 'frame_cache' cannot serve an online CausalResample (its frames are new for every "
                 f"item): set it to false"
             )
+        for key in ("seed", "data_seed"):
+            value = getattr(self, key)
+            if not (isinstance(value, int) and not isinstance(value, bool)) and not (
+                key == "data_seed" and value is None
+            ):
+                raise ConfigError(f"{w}: {key!r} must be an integer, got {value!r}")
         for key in ("num_workers", "num_build_workers"):
             value = getattr(self, key)
             if not isinstance(value, int) or value < 0:

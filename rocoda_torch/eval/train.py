@@ -2,7 +2,8 @@
 
 A run's folder holds `config.json` (what it is), `checkpoints/step_<n>.pt` (written atomically, the last
 one is where a killed run resumes), `train_log.jsonl` (one line per logged step) and, at the end,
-`summary.json`. Data order, dropout and the CVAE's noise are seeded from the config's seed: a run resumed
+`summary.json`. Data order, dropout and the CVAE's noise are seeded from the config's seed (the Dataset's
+draws from `data_seed` where one is given): a run resumed
 after a kill continues exactly where the uninterrupted run would be (the torch RNG state is checkpointed;
 the global RNG of the calling process is left as it was).
 
@@ -113,7 +114,7 @@ def build_dataset(cfg: TrainConfig, *, progress: bool = True) -> AugmentedDemoDa
         obs_keys=obs_keys,
         obs_horizon=int(policy_cfg.get("obs_horizon", 1)),
         action_horizon=chunk,
-        seed=cfg.seed,
+        seed=cfg.seed if cfg.data_seed is None else cfg.data_seed,
         cache_dir=cache_root(cfg),
         num_build_workers=cfg.num_build_workers,
         frame_cache=cfg.frame_cache and bool(cfg.cameras),
