@@ -287,12 +287,43 @@ TABLES["lead_lowdim"] = {
 
 # Before the tables: the low-dim ACT on 200 SE3Retarget demos of pick_place must succeed in at least half
 # of 50 in-distribution rollouts (the issue's bar; lerobot's ACT: 18 of 30 on the same kind of data).
+# The seed of a row is the config's seed, which also draws the SE3 demos; the `_data0` (`_data1`) rows hold
+# the data at those of seed 0 (1) (`data_seed`), so that their spread over seeds is the training's alone
+# (initial weights, batch order, dropout) on one data set, like lerobot's run on the demos of one seed. The
+# `_lerobot_recipe` row trains the compact ACT with lerobot 0.4.4's ACT defaults where the two have the
+# same knob (4 encoder layers, 4 CVAE layers, 8 heads, feed-forward 3200, constant lr 1e-5); the rest
+# (pre-norm layers, temporal ensembling) stays the compact ACT's. `_offsets` adds the compact ACT's
+# object-offsets token (each object's position less the gripper's, from the same observations; not in
+# lerobot's ACT), on seed 0's data or (without `_data0`) on each seed's own.
 TABLES["sanity"] = {
     "task": "pick_place",
     "cameras": [],
     "variants": ["in_distribution"],
     "profile": {"steps": 6000},
-    "rows": {"act_lowdim_se3_200": [se3()]},
+    "rows": {
+        "act_lowdim_se3_200": [se3()],
+        "act_lowdim_se3_200_data0": [se3()],
+        "act_lowdim_se3_200_data1": [se3()],
+        "act_lowdim_se3_200_offsets_data0": [se3()],
+        "act_lowdim_se3_200_offsets": [se3()],
+        "act_lowdim_se3_200_lerobot_recipe_data0": [se3()],
+    },
+    "row_policy": {
+        "act_lowdim_se3_200_offsets_data0": OFFSETS,
+        "act_lowdim_se3_200_offsets": OFFSETS,
+        "act_lowdim_se3_200_lerobot_recipe_data0": {
+            "enc_layers": 4,
+            "cvae_layers": 4,
+            "heads": 8,
+            "ff_dim": 3200,
+        },
+    },
+    "row_config": {
+        "act_lowdim_se3_200_data0": {"data_seed": 0},
+        "act_lowdim_se3_200_data1": {"data_seed": 1},
+        "act_lowdim_se3_200_offsets_data0": {"data_seed": 0},
+        "act_lowdim_se3_200_lerobot_recipe_data0": {"data_seed": 0, "lr": 1e-5, "lr_schedule": "constant"},
+    },
 }
 # The transport table has a single-view and a multi-view column: every row twice.
 TABLES["transport"]["rows"] = {
@@ -436,6 +467,7 @@ def row_config(table_name: str, row: str, seed: int, profile: dict, cache_dir: s
             "checkpoint_every": max(100, profile["steps"] // 6),
             "seed": seed,
             "cache_dir": cache_dir,
+            **spec.get("row_config", {}).get(row, {}),  # a row's own training settings (the sanity rows)
         },
         where=f"{table_name}/{row}",
     )
